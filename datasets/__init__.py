@@ -1,0 +1,1 @@
+"""Dataset helpers: locating the shared datasets, ground-truth loaders (see ``loaders``)."""

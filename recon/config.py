@@ -1,0 +1,200 @@
+"""Options of every stage, presets from ``pipelines/*.toml`` and ``--set section.key=value`` overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from recon import ReconError
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "pipelines"
+
+
+@dataclass
+class IngestOptions:
+    """How a folder of photographs becomes images and cameras.
+
+    ``camera_params`` (comma-separated, COLMAP's parameter order for ``camera_model``) fixes the
+    intrinsics of every camera and marks them as trusted; otherwise the focal length prior comes
+    from EXIF, or is ``default_focal_factor * max(width, height)`` pixels as in COLMAP.
+    """
+
+    camera_model: str = "SIMPLE_RADIAL"
+    camera_params: str = ""
+    single_camera: bool = False
+    default_focal_factor: float = 1.2
+    max_image_pixels: int = 178_956_970  # larger images are refused as decompression bombs
+
+
+@dataclass
+class FeatureOptions:
+    """SIFT (OpenCV) with RootSIFT; ``peak_threshold`` in COLMAP/VLFeat units (DoG on [0, 1] images)."""
+
+    max_num_features: int = 8192
+    max_image_size: int = 3200  # processing size in pixels (longest side); keypoints stored at full size
+    peak_threshold: float = 0.003  # COLMAP uses 0.02 / 3; lower keeps enough features on dark, low-contrast images
+    edge_threshold: float = 10.0
+    upright: bool = False
+    root_sift: bool = True
+
+
+@dataclass
+class PairOptions:
+    """Which image pairs are matched: ``auto`` = exhaustive up to ``exhaustive_limit`` images, else retrieval."""
+
+    method: str = "auto"  # auto | exhaustive | sequential | retrieval | pairs-file
+    exhaustive_limit: int = 120
+    sequential_overlap: int = 10
+    loop_closure: bool = True  # sequential: add retrieval neighbours too
+    retrieval_k: int = 25
+    vocab_size: int = 64
+    pairs_file: str = ""
+
+
+@dataclass
+class MatchOptions:
+    """Mutual nearest neighbours with Lowe's ratio test on L2-normalised (Root)SIFT descriptors."""
+
+    ratio: float = 0.8
+    max_distance: float = 0.7
+    cross_check: bool = True
+    matcher: str = "auto"  # auto | brute | flann
+    flann_min_features: int = 20000  # auto: FLANN when both images have more descriptors than this
+
+
+@dataclass
+class GeometryOptions:
+    """Robust two-view geometry with OpenCV USAC; thresholds in pixels of the full-size image."""
+
+    method: str = "magsac"  # magsac | lo-ransac
+    max_error: float = 4.0
+    confidence: float = 0.9999
+    max_iters: int = 10000
+    min_num_inliers: int = 15
+    min_inlier_ratio: float = 0.1
+    min_e_f_inlier_ratio: float = 0.95
+    max_h_inlier_ratio: float = 0.8
+    panoramic_max_angle_deg: float = 1.0  # median triangulation angle below this: pure rotation
+    self_calibrate: bool = True  # estimate an untrusted focal from the fundamental matrices
+    self_calibration_sharpness: float = 3.0  # cost at focal ×/÷ 1.5 over the minimum needed to accept
+
+
+@dataclass
+class SfmOptions:
+    """Incremental SfM (not built yet)."""
+
+    min_num_matches: int = 15
+
+
+@dataclass
+class DenseOptions:
+    """Dense depth maps (not built yet)."""
+
+    method: str = "planesweep"
+    max_image_size: int = 1600
+
+
+@dataclass
+class MeshOptions:
+    """Meshing (not built yet)."""
+
+    method: str = "poisson"
+    poisson_depth: int = 9
+
+
+@dataclass
+class RunOptions:
+    """Everything a run needs; one section per stage, as in the preset files."""
+
+    workers: int = 0  # 0 = all cores
+    check_colmap: bool = False
+    ingest: IngestOptions = field(default_factory=IngestOptions)
+    features: FeatureOptions = field(default_factory=FeatureOptions)
+    pairs: PairOptions = field(default_factory=PairOptions)
+    matches: MatchOptions = field(default_factory=MatchOptions)
+    geometry: GeometryOptions = field(default_factory=GeometryOptions)
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    dense: DenseOptions = field(default_factory=DenseOptions)
+    mesh: MeshOptions = field(default_factory=MeshOptions)
+
+    def section(self, name: str):
+        return getattr(self, name)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def available_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def _coerce(value: str | object, current: object, key: str):
+    """Turn a command-line string into the type of the option it overrides."""
+    if not isinstance(value, str) or isinstance(current, str):
+        if isinstance(current, bool) and not isinstance(value, bool):
+            raise ReconError(f"option {key}: expected true or false, got {value!r}")
+        if isinstance(current, (int, float)) and not isinstance(current, bool) and isinstance(value, bool):
+            raise ReconError(f"option {key}: expected a number, got {value!r}")
+        if isinstance(current, float) and isinstance(value, int):
+            return float(value)
+        if isinstance(current, int) and not isinstance(current, bool) and isinstance(value, float):
+            raise ReconError(f"option {key}: expected an integer, got {value!r}")
+        return value
+    if isinstance(current, bool):
+        low = value.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ReconError(f"option {key}: expected true or false, got {value!r}")
+    try:
+        return type(current)(value)
+    except ValueError:
+        raise ReconError(f"option {key}: expected {type(current).__name__}, got {value!r}") from None
+
+
+def set_option(options: RunOptions, key: str, value) -> None:
+    """Set ``section.name`` (or a top-level name) to ``value``, checking that the option exists."""
+    parts = key.split(".")
+    target = options
+    for part in parts[:-1]:
+        if not dataclasses.is_dataclass(getattr(target, part, None)):
+            raise ReconError(f"unknown option section {part!r} in {key!r}")
+        target = getattr(target, part)
+    name = parts[-1]
+    names = {f.name for f in dataclasses.fields(target)}
+    if name not in names or dataclasses.is_dataclass(getattr(target, name)):
+        raise ReconError(f"unknown option {key!r}; known: {', '.join(sorted(names))}")
+    setattr(target, name, _coerce(value, getattr(target, name), key))
+
+
+def _apply_table(options: RunOptions, table: dict, prefix: str = "") -> None:
+    for key, value in table.items():
+        if isinstance(value, dict):
+            _apply_table(options, value, f"{prefix}{key}.")
+        else:
+            set_option(options, prefix + key, value)
+
+
+def load_options(preset: str = "default", overrides: list[str] | None = None) -> RunOptions:
+    """Options of a preset (a name in ``pipelines/`` or a path to a TOML file) plus ``key=value`` overrides."""
+    path = Path(preset) if preset.endswith(".toml") else PRESET_DIR / f"{preset}.toml"
+    if not path.is_file():
+        raise ReconError(f"preset {preset!r} not found (known: {', '.join(available_presets())})")
+    try:
+        table = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ReconError(f"{path}: not valid TOML: {exc}") from None
+    options = RunOptions()
+    try:
+        _apply_table(options, table)
+    except ReconError as exc:
+        raise ReconError(f"{path}: {exc}") from None
+    for item in overrides or []:
+        if "=" not in item:
+            raise ReconError(f"--set {item!r}: expected key=value")
+        key, value = item.split("=", 1)
+        set_option(options, key.strip(), value.strip())
+    return options

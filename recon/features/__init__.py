@@ -1,0 +1,1 @@
+"""Features, pair selection, matching and two-view verification (OpenCV; no pycolmap in this path)."""

@@ -1,0 +1,116 @@
+"""SIFT extraction (OpenCV) with RootSIFT, in parallel over images, resumable per image.
+
+Keypoints are stored in COLMAP's layout, in full-size image pixels with pixel centres at +0.5:
+``x, y, a11, a12, a21, a22`` with ``[[a11, a12], [a21, a22]] = scale * [[cos θ, -sin θ], [sin θ, cos θ]]``,
+scale = OpenCV's ``size / 2`` and θ OpenCV's angle in radians. Descriptors are L2-unit vectors
+(RootSIFT: L1-normalise, square root) quantised as COLMAP does: ``min(255, round(512 · d))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from recon import ReconError
+from recon.config import FeatureOptions
+from recon.io.images import ImageError, read_image, to_gray
+from recon.workspace import Workspace
+
+
+@dataclass
+class ExtractTask:
+    image_id: int
+    path: str
+    options: FeatureOptions
+    max_pixels: int
+
+
+def sift_features(gray: np.ndarray, opts: FeatureOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints (N, 6) float32 in COLMAP layout at ``gray``'s resolution after processing-size scaling,
+    and uint8 descriptors (N, 128). ``gray`` is the full-size image."""
+    h, w = gray.shape[:2]
+    scale = min(1.0, opts.max_image_size / max(h, w))
+    work = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA) if scale < 1 else gray
+    # OpenCV compares DoG values on [0, 1] images with 0.5 * contrastThreshold / nOctaveLayers
+    sift = cv2.SIFT_create(
+        nfeatures=opts.max_num_features,
+        nOctaveLayers=3,
+        contrastThreshold=opts.peak_threshold * 2 * 3,
+        edgeThreshold=opts.edge_threshold,
+    )
+    if opts.upright:
+        keypoints = sift.detect(work, None)
+        unique = {}
+        for kp in keypoints:
+            kp.angle = 0.0
+            unique.setdefault((round(kp.pt[0], 2), round(kp.pt[1], 2), round(kp.size, 2)), kp)
+        keypoints, desc = sift.compute(work, list(unique.values()))
+    else:
+        keypoints, desc = sift.detectAndCompute(work, None)
+    if not keypoints:
+        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+    if len(keypoints) > opts.max_num_features:  # OpenCV keeps ties; enforce a hard cap by response
+        order = np.argsort([-kp.response for kp in keypoints], kind="stable")[: opts.max_num_features]
+        keypoints = [keypoints[i] for i in order]
+        desc = desc[order]
+    pts = np.array([kp.pt for kp in keypoints], np.float64)
+    sx, sy = w / work.shape[1], h / work.shape[0]
+    x = (pts[:, 0] + 0.5) * sx
+    y = (pts[:, 1] + 0.5) * sy
+    s = np.array([kp.size for kp in keypoints], np.float64) / 2.0 * (sx + sy) / 2.0
+    theta = np.radians([kp.angle for kp in keypoints])
+    c, si = np.cos(theta), np.sin(theta)
+    kps = np.stack([x, y, s * c, -s * si, s * si, s * c], axis=1).astype(np.float32)
+    return kps, quantise_descriptors(desc, opts.root_sift)
+
+
+def quantise_descriptors(desc: np.ndarray, root_sift: bool) -> np.ndarray:
+    d = desc.astype(np.float32)
+    if root_sift:
+        d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+        d = np.sqrt(d)
+    else:
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return np.minimum(255, np.round(512.0 * d)).astype(np.uint8)
+
+
+def extract_file(task: ExtractTask) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        rgb, _ = read_image(Path(task.path), task.max_pixels)
+    except ImageError as exc:
+        raise ReconError(f"{task.path}: {exc}") from None
+    return sift_features(to_gray(rgb), task.options)
+
+
+def clear(ws: Workspace) -> None:
+    if ws.database_path.exists():
+        with ws.database() as db:
+            db.clear_features()
+
+
+def run(ctx) -> dict:
+    ws, opts = ctx.workspace, ctx.options.features
+    root = ws.images_dir
+    with ws.database() as db:
+        images = db.images()
+        done = db.image_ids_with_features()
+        todo = [
+            ExtractTask(im.image_id, str(root / im.name), opts, ctx.options.ingest.max_image_pixels)
+            for im in images
+            if im.image_id not in done
+        ]
+        with ctx.progress(len(todo), "features") as bar:
+            for task, (kps, desc) in ctx.executor.map_unordered(extract_file, todo):
+                db.write_features(task.image_id, kps, desc)
+                bar.update()
+        counts = np.array(list(db.num_keypoints().values()))
+    return {
+        "images": len(images),
+        "extracted": len(todo),
+        "reused": len(images) - len(todo),
+        "keypoints_median": int(np.median(counts)) if len(counts) else 0,
+        "keypoints_min": int(counts.min()) if len(counts) else 0,
+    }

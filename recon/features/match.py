@@ -1,0 +1,149 @@
+"""Descriptor matching: mutual nearest neighbours with Lowe's ratio test, resumable per pair.
+
+Distances are COLMAP's: the angle (radians) between unit descriptors. ``brute`` computes the
+similarity matrix with one BLAS product per block of rows; ``flann`` uses OpenCV's KD-trees, for
+images with very many features.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from recon.config import MatchOptions
+from recon.io.database import Database, pair_id
+from recon.workspace import Workspace
+
+_BLOCK = 2048
+
+
+def unit_descriptors(desc: np.ndarray) -> np.ndarray:
+    d = desc.astype(np.float32)
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def match_brute(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
+    """Matches (k, 2) of indices into d1, d2 (unit float32 rows)."""
+    n, m = len(d1), len(d2)
+    if n < 2 or m < 2:
+        return np.zeros((0, 2), np.uint32)
+    best_j = np.empty(n, np.int64)
+    best_s = np.empty(n, np.float32)
+    second_s = np.empty(n, np.float32)
+    col_best_s = np.full(m, -np.inf, np.float32)
+    col_best_i = np.zeros(m, np.int64)
+    for start in range(0, n, _BLOCK):
+        s = d1[start : start + _BLOCK] @ d2.T
+        rows = np.arange(len(s))
+        j = s.argmax(axis=1)
+        top = s[rows, j]
+        col_i = s.argmax(axis=0)
+        col_s = s[col_i, np.arange(m)]
+        s[rows, j] = -np.inf  # the second best is the best of the rest
+        block = slice(start, start + len(s))
+        best_j[block], best_s[block], second_s[block] = j, top, s.max(axis=1)
+        better = col_s > col_best_s
+        col_best_s[better] = col_s[better]
+        col_best_i[better] = col_i[better] + start
+    return _filter(best_j, best_s, second_s, col_best_i, opts)
+
+
+def match_flann(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
+    if len(d1) < 2 or len(d2) < 2:
+        return np.zeros((0, 2), np.uint32)
+    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 128})
+    fwd = matcher.knnMatch(d1, d2, k=2)
+    best_j = np.array([f[0].trainIdx for f in fwd])
+    # L2 distance of unit vectors -> cosine similarity
+    best_s = np.array([1 - f[0].distance ** 2 / 2 for f in fwd], np.float32)
+    second_s = np.array([1 - f[1].distance ** 2 / 2 if len(f) > 1 else -1 for f in fwd], np.float32)
+    col_best_i = np.zeros(len(d2), np.int64)
+    if opts.cross_check:
+        for b in matcher.knnMatch(d2, d1, k=1):
+            if b:
+                col_best_i[b[0].queryIdx] = b[0].trainIdx
+    return _filter(best_j, best_s, second_s, col_best_i, opts)
+
+
+def _filter(best_j, best_s, second_s, col_best_i, opts: MatchOptions) -> np.ndarray:
+    angle1 = np.arccos(np.clip(best_s, -1, 1))
+    angle2 = np.arccos(np.clip(second_s, -1, 1))
+    keep = (angle1 <= opts.max_distance) & (angle1 < opts.ratio * angle2)
+    if opts.cross_check:
+        keep &= col_best_i[best_j] == np.arange(len(best_j))
+    i = np.nonzero(keep)[0]
+    return np.stack([i, best_j[i]], axis=1).astype(np.uint32)
+
+
+def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, opts: MatchOptions) -> np.ndarray:
+    d1, d2 = unit_descriptors(desc1), unit_descriptors(desc2)
+    use_flann = opts.matcher == "flann" or (
+        opts.matcher == "auto" and min(len(d1), len(d2)) > opts.flann_min_features
+    )
+    return match_flann(d1, d2, opts) if use_flann else match_brute(d1, d2, opts)
+
+
+@dataclass
+class MatchTask:
+    database: str
+    image_id1: int
+    image_id2: int
+    options: MatchOptions
+
+
+_cache: OrderedDict = OrderedDict()
+
+
+def _descriptors(database: str, image_id: int) -> np.ndarray:
+    key = (database, image_id)
+    if key in _cache:
+        _cache.move_to_end(key)
+        return _cache[key]
+    with Database(database, readonly=True) as db:
+        desc = db.read_descriptors(image_id)
+    _cache[key] = desc
+    while len(_cache) > 64:
+        _cache.popitem(last=False)
+    return desc
+
+
+def match_pair(task: MatchTask) -> np.ndarray:
+    return match_descriptors(
+        _descriptors(task.database, task.image_id1), _descriptors(task.database, task.image_id2), task.options
+    )
+
+
+def clear(ws: Workspace) -> None:
+    if ws.database_path.exists():
+        with ws.database() as db:
+            db.clear_matches()
+
+
+def run(ctx) -> dict:
+    ws, opts = ctx.workspace, ctx.options.matches
+    pairs = ws.read_pairs()
+    with ws.database() as db:
+        ids = {im.name: im.image_id for im in db.images()}
+        done = db.matched_pair_ids()
+        todo = [
+            MatchTask(str(ws.database_path), ids[a], ids[b], opts)
+            for a, b in pairs
+            if pair_id(ids[a], ids[b]) not in done
+        ]
+        # group by first image so that workers reuse cached descriptors
+        todo.sort(key=lambda t: (t.image_id1, t.image_id2))
+        with ctx.progress(len(todo), "matches") as bar:
+            for task, matches in ctx.executor.map_unordered(match_pair, todo):
+                db.write_matches(task.image_id1, task.image_id2, matches)
+                bar.update()
+        stored = db.num_matches()
+        counts = np.array([stored.get(pair_id(ids[a], ids[b]), 0) for a, b in pairs])
+    return {
+        "pairs": len(pairs),
+        "matched": len(todo),
+        "reused": len(pairs) - len(todo),
+        "matches_median": int(np.median(counts)) if len(counts) else 0,
+    }

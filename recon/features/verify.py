@@ -1,0 +1,316 @@
+"""Two-view geometric verification with OpenCV USAC, classified like COLMAP, and focal self-calibration.
+
+For each matched pair: F and H (pixels), and E (normalised coordinates) when both cameras have a trusted
+focal length. Configuration, as COLMAP's ``TwoViewGeometry``: CALIBRATED when E explains nearly as many
+matches as F, else UNCALIBRATED; PLANAR / PANORAMIC (calibrated) or PLANAR_OR_PANORAMIC (uncalibrated)
+when H explains most of them; DEGENERATE when too few inliers. Only the inliers of the chosen model are
+stored, with F, E, H and the relative pose ``cam2_from_cam1`` (unit translation) where E was found.
+
+A camera whose focal length is only the 1.2 × size guess is self-calibrated first: the focal that makes
+``E = Kᵀ F K`` closest to an essential matrix (two equal singular values) over the non-planar pairs.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from recon.camera import calibration_matrix, with_focal
+from recon.config import GeometryOptions
+from recon.geometry import rotmat_to_quat
+from recon.io.database import Database, TwoViewGeometry, pair_id, pair_ids
+from recon.workspace import Workspace
+
+UNDEFINED, DEGENERATE, CALIBRATED, UNCALIBRATED, PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC = 0, 1, 2, 3, 4, 5, 6
+CONFIG_NAMES = {
+    0: "undefined", 1: "degenerate", 2: "calibrated", 3: "uncalibrated", 4: "planar", 5: "panoramic",
+    6: "planar_or_panoramic",
+}
+
+
+def _usac(method: str) -> int:
+    return {"magsac": cv2.USAC_MAGSAC, "lo-ransac": cv2.USAC_DEFAULT, "ransac": cv2.RANSAC}[method]
+
+
+def estimate_fundamental(p1, p2, opts: GeometryOptions):
+    """F (x2ᵀ F x1 = 0, pixels) and the inlier mask; (None, empty) when it fails."""
+    if len(p1) < 8:
+        return None, np.zeros(len(p1), bool)
+    F, mask = cv2.findFundamentalMat(p1, p2, _usac(opts.method), opts.max_error, opts.confidence, opts.max_iters)
+    if F is None or F.shape != (3, 3):
+        return None, np.zeros(len(p1), bool)
+    return F, mask.ravel().astype(bool)
+
+
+def estimate_homography(p1, p2, opts: GeometryOptions):
+    if len(p1) < 4:
+        return None, np.zeros(len(p1), bool)
+    H, mask = cv2.findHomography(p1, p2, _usac(opts.method), opts.max_error, maxIters=opts.max_iters,
+                                 confidence=opts.confidence)
+    if H is None:
+        return None, np.zeros(len(p1), bool)
+    return H, mask.ravel().astype(bool)
+
+
+def estimate_essential(n1, n2, focal: float, opts: GeometryOptions):
+    """E, inlier mask, and cam2_from_cam1 (R, unit t) from normalised image coordinates."""
+    if len(n1) < 5:
+        return None, np.zeros(len(n1), bool), None, None
+    E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), _usac(opts.method), opts.confidence,
+                                   opts.max_error / focal, maxIters=opts.max_iters)
+    if E is None or E.shape != (3, 3):
+        return None, np.zeros(len(n1), bool), None, None
+    mask = mask.ravel().astype(bool)
+    _, R, t, pose_mask = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask.astype(np.uint8).copy())
+    return E, mask, R, t.ravel()
+
+
+def triangulation_angles_deg(n1, n2, R, t) -> np.ndarray:
+    """Angles at the triangulated points between the two viewing rays (degrees)."""
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([R, t.reshape(3, 1)])
+    X = cv2.triangulatePoints(P1, P2, n1.T.astype(float), n2.T.astype(float))
+    X = (X[:3] / np.where(np.abs(X[3]) < 1e-12, 1e-12, X[3])).T
+    c2 = -R.T @ t
+    r1, r2 = X, X - c2
+    cos = (r1 * r2).sum(1) / np.maximum(np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1), 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def normalise(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    return (points - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+
+
+def verify_matches(p1, p2, matches, K1, K2, opts: GeometryOptions) -> TwoViewGeometry:
+    """Two-view geometry of matched points ``p1[matches[:, 0]]`` ↔ ``p2[matches[:, 1]]`` (pixels).
+
+    ``K1``/``K2`` are given when the focal lengths are trusted (then E is estimated).
+    """
+    n = len(matches)
+    empty = TwoViewGeometry(DEGENERATE, np.zeros((0, 2), np.uint32))
+    if n < opts.min_num_inliers:
+        return empty
+    x1 = p1[matches[:, 0]].astype(np.float64)
+    x2 = p2[matches[:, 1]].astype(np.float64)
+    F, f_mask = estimate_fundamental(x1, x2, opts)
+    H, h_mask = estimate_homography(x1, x2, opts)
+    n_f, n_h = int(f_mask.sum()), int(h_mask.sum())
+    E = R = t = None
+    n_e, e_mask = 0, np.zeros(n, bool)
+    if K1 is not None and K2 is not None:
+        n1, n2 = normalise(x1, K1), normalise(x2, K2)
+        focal = (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1]) / 4
+        E, e_mask, R, t = estimate_essential(n1, n2, focal, opts)
+        n_e = int(e_mask.sum())
+    min_inliers = max(opts.min_num_inliers, opts.min_inlier_ratio * n)
+    if E is not None and n_e >= min_inliers and n_e >= opts.min_e_f_inlier_ratio * n_f:
+        config, mask, n_best = CALIBRATED, e_mask, n_e
+    elif F is not None and n_f >= min_inliers:
+        config, mask, n_best = UNCALIBRATED, f_mask, n_f
+        R = t = None
+    else:
+        return empty
+    if H is not None and n_h > opts.max_h_inlier_ratio * n_best:
+        if config == CALIBRATED:
+            angles = triangulation_angles_deg(n1[e_mask], n2[e_mask], R, t)
+            config = PANORAMIC if np.median(angles) < opts.panoramic_max_angle_deg else PLANAR
+        else:
+            config = PLANAR_OR_PANORAMIC
+        if config != CALIBRATED and n_h >= n_best:
+            mask = h_mask
+    geom = TwoViewGeometry(config, matches[mask].astype(np.uint32), F, E, H)
+    if R is not None:
+        geom.qvec, geom.tvec = rotmat_to_quat(R), np.asarray(t, float)
+    return geom
+
+
+def self_calibrate_focal(fundamentals: list[np.ndarray], width: int, height: int,
+                         weights: list[float]) -> dict | None:
+    """Focal length (pixels) shared by both views of every F, principal point at the image centre.
+
+    Minimises the weighted median over pairs of (s1 - s2) / (s1 + s2), the singular values of
+    ``Kᵀ F K``. Returns ``{"focal", "cost", "sharpness"}`` — sharpness is the cost at focal / 1.5 and
+    × 1.5 over the cost at the minimum, near 1 when the views cannot tell the focal (e.g. all optical
+    axes through one point, as on a ring around an object) — or None with fewer than three pairs.
+    """
+    if len(fundamentals) < 3:
+        return None
+    size = max(width, height)
+    cx, cy = width / 2.0, height / 2.0
+    w = np.asarray(weights, float)
+
+    def cost(f: float) -> float:
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+        c = []
+        for F in fundamentals:
+            s = np.linalg.svd(K.T @ F @ K, compute_uv=False)
+            c.append((s[0] - s[1]) / max(s[0] + s[1], 1e-300))
+        c = np.asarray(c)
+        order = np.argsort(c)
+        cum = np.cumsum(w[order])
+        return float(c[order][np.searchsorted(cum, cum[-1] / 2)])
+
+    grid = np.geomspace(0.3, 8.0, 160) * size
+    costs = np.array([cost(f) for f in grid])
+    i = int(np.argmin(costs))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    fine = np.linspace(lo, hi, 41)
+    fine_costs = np.array([cost(f) for f in fine])
+    j = int(np.argmin(fine_costs))
+    focal, best = float(fine[j]), float(fine_costs[j])
+    sharpness = min(cost(focal / 1.5), cost(focal * 1.5)) / max(best, 1e-12)
+    return {"focal": focal, "cost": best, "sharpness": float(sharpness)}
+
+
+@dataclass
+class VerifyTask:
+    database: str
+    image_id1: int
+    image_id2: int
+    K1: np.ndarray | None
+    K2: np.ndarray | None
+    options: GeometryOptions
+    fundamental_only: bool = False
+
+
+_cache: OrderedDict = OrderedDict()
+
+
+def _keypoints(database: str, image_id: int) -> np.ndarray:
+    key = (database, image_id)
+    if key not in _cache:
+        with Database(database, readonly=True) as db:
+            _cache[key] = db.read_keypoints(image_id)[:, :2].astype(np.float64)
+        while len(_cache) > 256:
+            _cache.popitem(last=False)
+    return _cache[key]
+
+
+def verify_pair(task: VerifyTask):
+    with Database(task.database, readonly=True) as db:
+        matches = db.read_matches(task.image_id1, task.image_id2)
+    p1, p2 = _keypoints(task.database, task.image_id1), _keypoints(task.database, task.image_id2)
+    if task.fundamental_only:
+        if len(matches) < task.options.min_num_inliers:
+            return None
+        x1, x2 = p1[matches[:, 0]], p2[matches[:, 1]]
+        F, f_mask = estimate_fundamental(x1, x2, task.options)
+        _, h_mask = estimate_homography(x1, x2, task.options)
+        return F, int(f_mask.sum()), int(h_mask.sum()), len(matches)
+    return verify_matches(p1, p2, matches, task.K1, task.K2, task.options)
+
+
+def clear(ws: Workspace) -> None:
+    """Remove the verified geometries and restore the cameras that self-calibration changed."""
+    if not ws.database_path.exists():
+        return
+    with ws.database() as db:
+        db.clear_two_view_geometries()
+        if ws.ingest_path.exists():
+            for cam in ws.read_ingest()["cameras"]:
+                db.update_camera(cam["camera_id"], np.array(cam["params"]), cam["prior_focal_length"])
+
+
+def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
+    """Self-calibrate each untrusted camera from the pairs inside it; updates the database."""
+    opts = ctx.options.geometry
+    cameras = db.cameras()
+    untrusted = {cid for cid, cam in cameras.items() if not cam.prior_focal_length}
+    camera_of = {im.image_id: im.camera_id for im in images}
+    report = []
+    if not opts.self_calibrate or not untrusted:
+        return report
+    tasks = [
+        VerifyTask(str(ctx.workspace.database_path), a, b, None, None, opts, fundamental_only=True)
+        for a, b in pairs
+        if camera_of[a] == camera_of[b] and camera_of[a] in untrusted
+    ]
+    per_camera: dict[int, tuple[list, list]] = {cid: ([], []) for cid in untrusted}
+    with ctx.progress(len(tasks), "self-calibration") as bar:
+        for task, result in ctx.executor.map_unordered(verify_pair, tasks):
+            bar.update()
+            if result is None or result[0] is None:
+                continue
+            F, n_f, n_h, n = result
+            if n_f >= max(opts.min_num_inliers, 30) and n_h < opts.max_h_inlier_ratio * n_f:
+                per_camera[camera_of[task.image_id1]][0].append(F)
+                per_camera[camera_of[task.image_id1]][1].append(n_f)
+    for cid, (Fs, weights) in per_camera.items():
+        cam = cameras[cid]
+        K = calibration_matrix(cam.model_id, cam.params)
+        found = self_calibrate_focal(Fs, cam.width, cam.height, weights)
+        entry = {"camera_id": cid, "prior_focal": float(K[0, 0]), "pairs": len(Fs), "accepted": False}
+        if found is not None:
+            entry.update(found)
+            size = max(cam.width, cam.height)
+            # accept only a clear, sharp minimum inside the searched range
+            entry["accepted"] = (found["cost"] < 0.05 and found["sharpness"] >= opts.self_calibration_sharpness
+                                 and 0.35 * size < found["focal"] < 7.5 * size)
+        if entry["accepted"]:
+            db.update_camera(cid, with_focal(cam.model_id, cam.params, found["focal"]), True)
+            ctx.log.info(f"[geometry] camera {cid}: self-calibrated focal {found['focal']:.1f} px "
+                         f"(prior {K[0, 0]:.1f} px, {len(Fs)} pairs, sharpness {found['sharpness']:.1f})")
+        else:
+            ctx.log.info(f"[geometry] camera {cid}: focal not observable from the two-view geometries "
+                         f"({len(Fs)} pairs, sharpness {entry.get('sharpness', 0):.2f}); keeping the prior "
+                         f"{K[0, 0]:.1f} px, to be refined by SfM")
+        report.append(entry)
+    return report
+
+
+def run(ctx) -> dict:
+    ws, opts = ctx.workspace, ctx.options.geometry
+    with ws.database() as db:
+        images = db.images()
+        pairs = [pair_ids(pid) for pid in sorted(db.matched_pair_ids())]
+        done = db.verified_pair_ids()
+        calibration = [] if done else _self_calibrate(ctx, db, images, pairs)
+        cameras = db.cameras()
+        camera_of = {im.image_id: im.camera_id for im in images}
+
+        def K(image_id):
+            cam = cameras[camera_of[image_id]]
+            return calibration_matrix(cam.model_id, cam.params) if cam.prior_focal_length else None
+
+        todo = [
+            VerifyTask(str(ws.database_path), a, b, K(a), K(b), opts)
+            for a, b in pairs
+            if pair_id(a, b) not in done
+        ]
+        with ctx.progress(len(todo), "geometry") as bar:
+            for task, geom in ctx.executor.map_unordered(verify_pair, todo):
+                db.write_two_view_geometry(task.image_id1, task.image_id2, geom)
+                bar.update()
+        stats = match_graph_statistics(db.two_view_geometries(), [im.image_id for im in images], opts)
+    stats["self_calibration"] = calibration
+    return stats
+
+
+def match_graph_statistics(geoms: dict, image_ids: list[int], opts: GeometryOptions) -> dict:
+    """Pairs tried and verified, inliers per verified pair (median, p10), configurations, components."""
+    verified = {k: g for k, g in geoms.items() if g.config != DEGENERATE and len(g.inliers) >= opts.min_num_inliers}
+    inliers = np.array([len(g.inliers) for g in verified.values()])
+    index = {iid: i for i, iid in enumerate(image_ids)}
+    rows = [index[a] for a, _ in verified]
+    cols = [index[b] for _, b in verified]
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(image_ids), len(image_ids)))
+    n_comp, labels = connected_components(graph, directed=False)
+    sizes = sorted(np.bincount(labels).tolist(), reverse=True)
+    configs: dict[str, int] = {}
+    for g in geoms.values():
+        name = CONFIG_NAMES.get(g.config, str(g.config))
+        configs[name] = configs.get(name, 0) + 1
+    return {
+        "pairs_tried": len(geoms),
+        "pairs_verified": len(verified),
+        "inliers_median": float(np.median(inliers)) if len(inliers) else 0.0,
+        "inliers_p10": float(np.percentile(inliers, 10)) if len(inliers) else 0.0,
+        "connected_components": int(n_comp),
+        "component_sizes": sizes,
+        "configurations": configs,
+    }

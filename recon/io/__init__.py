@@ -1,0 +1,1 @@
+"""File formats: the COLMAP database, images and EXIF, atomic JSON/text writes."""

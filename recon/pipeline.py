@@ -1,0 +1,217 @@
+"""The orchestrator: stage order, fingerprints, skip and resume, progress, ``summary.json``.
+
+A stage is ``run(ctx) -> dict`` (counts for the summary) plus ``clear(workspace)`` that removes its
+outputs. A stage's fingerprint hashes its options, the fingerprint of the stage before it and, for
+ingest, the listing of the image folder: a finished stage with an unchanged fingerprint is skipped;
+a changed one is cleared and rerun with everything after it; a stage that was interrupted resumes
+with the same fingerprint from its last finished unit of work (image, pair).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from recon import ReconError, __version__
+from recon.config import RunOptions
+from recon.executor import LocalExecutor, default_workers, peak_rss_mb, reset_peak_rss
+from recon.workspace import Workspace, now
+
+
+@dataclass
+class Context:
+    """What a running stage may use; it does not choose paths or print."""
+
+    workspace: Workspace
+    options: RunOptions
+    log: logging.Logger
+    quiet: bool = False
+    executor: LocalExecutor = field(default=None)
+
+    def __post_init__(self):
+        if self.executor is None:
+            self.executor = LocalExecutor(self.options.workers)
+
+    @property
+    def workers(self) -> int:
+        return default_workers(self.options.workers)
+
+    def progress(self, total: int, desc: str):
+        """A progress bar with ETA on stderr; silent with --quiet or when stderr is not a terminal."""
+        from tqdm import tqdm
+
+        disable = self.quiet or not sys.stderr.isatty()
+        return tqdm(total=total, desc=desc, unit="it", disable=disable, dynamic_ncols=True, leave=False)
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    section: str | None  # the options section the stage reads
+    run: Callable[[Context], dict] | None  # None: not built yet
+    clear: Callable[[Workspace], None]
+    issue: str = ""  # where a stage that is not built yet is tracked
+    extra_fingerprint: Callable[[Context], object] | None = None
+
+
+def _clear_nothing(_ws: Workspace) -> None:
+    return None
+
+
+def _stages() -> list[Stage]:
+    from recon import ingest
+    from recon.features import extract, match, pairs, verify
+
+    return [
+        Stage("ingest", "ingest", ingest.run, ingest.clear, extra_fingerprint=ingest.folder_listing),
+        Stage("features", "features", extract.run, extract.clear),
+        Stage("pairs", "pairs", pairs.run, pairs.clear, extra_fingerprint=pairs.pairs_file_digest),
+        Stage("matches", "matches", match.run, match.clear),
+        Stage("geometry", "geometry", verify.run, verify.clear),
+        Stage("sfm", "sfm", None, _clear_nothing, issue="#4 incremental SfM"),
+        Stage("dense", "dense", None, _clear_nothing, issue="#7 dense reconstruction"),
+        Stage("fusion", "dense", None, _clear_nothing, issue="#7 dense reconstruction"),
+        Stage("mesh", "mesh", None, _clear_nothing, issue="#7 meshing"),
+        Stage("export", None, None, _clear_nothing, issue="#7 exports"),
+        Stage("report", None, None, _clear_nothing, issue="#9 report"),
+    ]
+
+
+STAGE_NAMES = [
+    "ingest", "features", "pairs", "matches", "geometry", "sfm", "dense", "fusion", "mesh", "export", "report",
+]
+
+
+def fingerprint(stage: Stage, ctx: Context, upstream: str) -> str:
+    payload = {
+        "stage": stage.name,
+        "options": dataclasses.asdict(ctx.options.section(stage.section)) if stage.section else None,
+        "upstream": upstream,
+        "extra": stage.extra_fingerprint(ctx) if stage.extra_fingerprint else None,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def setup_logging(workspace: Workspace, quiet: bool) -> logging.Logger:
+    log = logging.getLogger("recon")
+    log.setLevel(logging.DEBUG)
+    for handler in list(log.handlers):
+        log.removeHandler(handler)
+        handler.close()
+    workspace.root.mkdir(parents=True, exist_ok=True)
+    file_handler = logging.FileHandler(workspace.log_path, encoding="utf-8")
+    file_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    log.addHandler(file_handler)
+    if not quiet:
+        console = logging.StreamHandler(sys.stderr)
+        console.setLevel(logging.INFO)
+        console.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(console)
+    log.propagate = False
+    return log
+
+
+def run_pipeline(ctx: Context, until: str | None = None) -> dict:
+    """Run the stages in order up to and including ``until``; returns the summary."""
+    stages = _stages()
+    names = [s.name for s in stages]
+    if until is not None and until not in names:
+        raise ReconError(f"unknown stage {until!r} (stages: {', '.join(names)})")
+    last = names.index(until) if until else len(stages) - 1
+    ws, log = ctx.workspace, ctx.log
+    state = ws.read_state()
+    summary = ws.read_summary()
+    summary.update({"recon_version": __version__, "workspace": str(ws.root), "options": ctx.options.to_dict()})
+    summary.setdefault("stages", {})
+    upstream = ""
+    for index, stage in enumerate(stages[: last + 1]):
+        if stage.run is None:
+            for later in stages[index : last + 1]:
+                log.info(f"[{later.name}] not available: not built yet (tracked in issue {later.issue})")
+                summary["stages"][later.name] = {"status": "not_available", "issue": later.issue}
+                state.pop(later.name, None)
+            break
+        fp = fingerprint(stage, ctx, upstream)
+        record = state.get(stage.name)
+        if record and record["fingerprint"] == fp and record["status"] == "done":
+            log.info(f"[{stage.name}] up to date (cached)")
+            summary["stages"].setdefault(stage.name, {})["status"] = "cached"
+            upstream = fp
+            continue
+        if record is None or record["fingerprint"] != fp:
+            # new inputs or options: this stage and everything after it start again
+            for later in stages[index:]:
+                later.clear(ws)
+                state.pop(later.name, None)
+                summary["stages"].pop(later.name, None)
+        resumed = bool(record and record["fingerprint"] == fp)
+        state[stage.name] = {"fingerprint": fp, "status": "running", "started": now()}
+        ws.write_state(state)
+        log.info(f"[{stage.name}] {'resuming' if resumed else 'running'}")
+        reset_peak_rss()
+        ctx.executor.worker_peak_mb = 0.0
+        started, t0 = now(), time.perf_counter()
+        try:
+            counts = stage.run(ctx)
+        except BaseException:
+            summary["stages"][stage.name] = {"status": "failed", "started": started, "ended": now()}
+            ws.write_summary(summary)
+            raise
+        wall = time.perf_counter() - t0
+        state[stage.name].update(status="done", ended=now())
+        ws.write_state(state)
+        summary["stages"][stage.name] = {
+            "status": "done",
+            "resumed": resumed,
+            "started": started,
+            "ended": now(),
+            "wall_s": round(wall, 3),
+            "peak_rss_mb": round(peak_rss_mb(), 1),
+            "workers_peak_rss_mb": round(ctx.executor.worker_peak_mb, 1),
+            "counts": counts,
+            "options": dataclasses.asdict(ctx.options.section(stage.section)) if stage.section else None,
+        }
+        ws.write_summary(summary)
+        log.info(f"[{stage.name}] done in {wall:.1f} s: " + ", ".join(f"{k}={v}" for k, v in _flat(counts)))
+        upstream = fp
+    ws.write_state(state)
+    ws.write_summary(summary)
+    return summary
+
+
+def _flat(counts: dict):
+    for key, value in counts.items():
+        if isinstance(value, (int, float, str)):
+            yield key, value
+
+
+def workspace_info(ws: Workspace) -> list[dict]:
+    """What is in a workspace, per stage, for ``recon info``."""
+    ws.require()
+    state, summary = ws.read_state(), ws.read_summary()
+    rows = []
+    for name in STAGE_NAMES:
+        entry = summary.get("stages", {}).get(name, {})
+        status = state.get(name, {}).get("status") or entry.get("status") or "not run"
+        rows.append(
+            {
+                "stage": name,
+                "status": status,
+                "wall_s": entry.get("wall_s"),
+                "peak_rss_mb": entry.get("peak_rss_mb"),
+                "counts": entry.get("counts", {}),
+                "issue": entry.get("issue", ""),
+            }
+        )
+    return rows
+
+
+def images_root(ws: Workspace) -> Path:
+    return ws.images_dir

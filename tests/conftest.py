@@ -1,0 +1,73 @@
+"""Shared fixtures: the shared datasets (skipped with the reason when absent) and pipeline runs on them."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from datasets.loaders import shared_datasets_dir  # noqa: E402
+
+SAMPLE = ROOT / "datasets" / "temple_sparse_ring"
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    """``../shared/datasets`` or ``$RECON_DATA``; the test is skipped, with the reason, when neither exists."""
+    found = shared_datasets_dir()
+    if found is None:
+        pytest.skip("shared datasets not found: set RECON_DATA or place them in ../shared/datasets")
+    return found
+
+
+def dataset(data_dir: Path, name: str) -> Path:
+    path = data_dir / name
+    if not path.is_dir():
+        pytest.skip(f"dataset {name} not found in {data_dir}")
+    return path
+
+
+def run_recon(images: Path, workspace: Path, until: str = "geometry", overrides=(), workers: int = 0, **ingest):
+    """Run the pipeline in-process; returns the Workspace."""
+    from recon.config import load_options, set_option
+    from recon.pipeline import Context, run_pipeline
+    from recon.workspace import Workspace
+
+    options = load_options("default", list(overrides))
+    options.workers = workers
+    for key, value in ingest.items():
+        set_option(options, f"ingest.{key}", value)
+    ws = Workspace(workspace)
+    ws.create(images)
+    log = logging.getLogger("recon.test")
+    run_pipeline(Context(ws, options, log, quiet=True), until=until)
+    return ws
+
+
+@pytest.fixture(scope="session")
+def geometry_runs(tmp_path_factory):
+    """Pipeline runs up to geometry, one per (dataset, variant), computed once per session."""
+    cache = {}
+
+    def get(images: Path, key: str, **kwargs):
+        if key not in cache:
+            ws_dir = tmp_path_factory.mktemp(key)
+            cache[key] = run_recon(images, ws_dir / "ws", **kwargs)
+        return cache[key]
+
+    yield get
+    cache.clear()
+
+
+def copy_images(src: Path, dst: Path, names=None) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    for p in sorted(src.iterdir()):
+        if p.suffix.lower() in (".png", ".jpg", ".jpeg") and (names is None or p.name in names):
+            shutil.copy(p, dst / p.name)
+    return dst
