@@ -73,10 +73,10 @@ class GeometryOptions:
     confidence: float = 0.9999
     max_iters: int = 10000
     min_num_inliers: int = 15
-    min_inlier_ratio: float = 0.1
+    min_inlier_ratio: float = 0.25
     min_e_f_inlier_ratio: float = 0.95
     max_h_inlier_ratio: float = 0.8
-    panoramic_max_angle_deg: float = 1.0  # median triangulation angle below this: pure rotation
+    panoramic_max_angle_deg: float = 1.0  # planar pairs whose baseline/depth is below this angle: pure rotation
     self_calibrate: bool = True  # estimate an untrusted focal from the fundamental matrices
     self_calibration_sharpness: float = 3.0  # cost at focal ×/÷ 1.5 over the minimum needed to accept
 

@@ -17,12 +17,14 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.optimize import minimize_scalar
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from recon.camera import calibration_matrix, with_focal
 from recon.config import GeometryOptions
 from recon.geometry import rotmat_to_quat
+from recon.geometry.two_view import essential_from_pose, refine_relative_pose, sampson_errors
 from recon.io.database import Database, TwoViewGeometry, pair_id, pair_ids
 from recon.workspace import Workspace
 
@@ -58,28 +60,24 @@ def estimate_homography(p1, p2, opts: GeometryOptions):
 
 
 def estimate_essential(n1, n2, focal: float, opts: GeometryOptions):
-    """E, inlier mask, and cam2_from_cam1 (R, unit t) from normalised image coordinates."""
+    """E, inlier mask, and cam2_from_cam1 (R, unit t) from normalised image coordinates.
+
+    USAC gives a first E and inliers; the pose is then refined on all inliers (robust Sampson error)
+    and the inliers re-selected with the refined E.
+    """
     if len(n1) < 5:
         return None, np.zeros(len(n1), bool), None, None
-    E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), _usac(opts.method), opts.confidence,
-                                   opts.max_error / focal, maxIters=opts.max_iters)
+    threshold = opts.max_error / focal
+    E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), _usac(opts.method), opts.confidence, threshold,
+                                   maxIters=opts.max_iters)
     if E is None or E.shape != (3, 3):
         return None, np.zeros(len(n1), bool), None, None
     mask = mask.ravel().astype(bool)
-    _, R, t, pose_mask = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask.astype(np.uint8).copy())
-    return E, mask, R, t.ravel()
-
-
-def triangulation_angles_deg(n1, n2, R, t) -> np.ndarray:
-    """Angles at the triangulated points between the two viewing rays (degrees)."""
-    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
-    P2 = np.hstack([R, t.reshape(3, 1)])
-    X = cv2.triangulatePoints(P1, P2, n1.T.astype(float), n2.T.astype(float))
-    X = (X[:3] / np.where(np.abs(X[3]) < 1e-12, 1e-12, X[3])).T
-    c2 = -R.T @ t
-    r1, r2 = X, X - c2
-    cos = (r1 * r2).sum(1) / np.maximum(np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1), 1e-12)
-    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    _, R, t, _ = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask.astype(np.uint8).copy())
+    R, t = refine_relative_pose(n1[mask], n2[mask], R, t.ravel(), scale=1.0 / focal)
+    E = essential_from_pose(R, t)
+    mask = np.abs(sampson_errors(E, n1, n2)) < threshold
+    return E, mask, R, t
 
 
 def normalise(points: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -117,8 +115,9 @@ def verify_matches(p1, p2, matches, K1, K2, opts: GeometryOptions) -> TwoViewGeo
         return empty
     if H is not None and n_h > opts.max_h_inlier_ratio * n_best:
         if config == CALIBRATED:
-            angles = triangulation_angles_deg(n1[e_mask], n2[e_mask], R, t)
-            config = PANORAMIC if np.median(angles) < opts.panoramic_max_angle_deg else PLANAR
+            # K2⁻¹ H K1 = R + t nᵀ / d: a rotation (equal singular values) when the baseline is nil
+            s = np.linalg.svd(np.linalg.inv(K2) @ H @ K1, compute_uv=False)
+            config = PANORAMIC if s[0] / s[2] - 1 < 2 * np.radians(opts.panoramic_max_angle_deg) else PLANAR
         else:
             config = PLANAR_OR_PANORAMIC
         if config != CALIBRATED and n_h >= n_best:
@@ -167,6 +166,31 @@ def self_calibrate_focal(fundamentals: list[np.ndarray], width: int, height: int
     return {"focal": focal, "cost": best, "sharpness": float(sharpness)}
 
 
+def refine_focal(points: list[tuple[np.ndarray, np.ndarray]], weights: list[float], focal: float,
+                 cx: float, cy: float, opts: GeometryOptions) -> float:
+    """Refine a self-calibrated focal by minimising the robust Sampson error (pixels) of the best pairs,
+    each with its own refined relative pose, over focal lengths within ±20 %."""
+    best = np.argsort(weights)[::-1][:15]
+
+    def cost(f: float) -> float:
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+        total = 0.0
+        for i in best:
+            n1, n2 = normalise(points[i][0], K), normalise(points[i][1], K)
+            E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.RANSAC, 0.999, opts.max_error / f)
+            if E is None or E.shape != (3, 3):
+                continue
+            _, R, t, _ = cv2.recoverPose(E, n1, n2, np.eye(3))
+            R, t = refine_relative_pose(n1, n2, R, t.ravel(), scale=1.0 / f)
+            r = sampson_errors(essential_from_pose(R, t), n1, n2) * f
+            total += float(np.log1p(r**2).sum())  # Cauchy with a 1 px scale
+        return total
+
+    result = minimize_scalar(cost, bounds=(0.8 * focal, 1.25 * focal), method="bounded",
+                             options={"xatol": 1e-3 * focal})
+    return float(result.x)
+
+
 @dataclass
 class VerifyTask:
     database: str
@@ -201,7 +225,8 @@ def verify_pair(task: VerifyTask):
         x1, x2 = p1[matches[:, 0]], p2[matches[:, 1]]
         F, f_mask = estimate_fundamental(x1, x2, task.options)
         _, h_mask = estimate_homography(x1, x2, task.options)
-        return F, int(f_mask.sum()), int(h_mask.sum()), len(matches)
+        keep = np.nonzero(f_mask)[0][:: max(1, int(f_mask.sum()) // 300)]  # a sample for focal refinement
+        return F, int(f_mask.sum()), int(h_mask.sum()), x1[keep], x2[keep]
     return verify_matches(p1, p2, matches, task.K1, task.K2, task.options)
 
 
@@ -230,17 +255,18 @@ def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
         for a, b in pairs
         if camera_of[a] == camera_of[b] and camera_of[a] in untrusted
     ]
-    per_camera: dict[int, tuple[list, list]] = {cid: ([], []) for cid in untrusted}
+    per_camera: dict[int, tuple[list, list, list]] = {cid: ([], [], []) for cid in untrusted}
     with ctx.progress(len(tasks), "self-calibration") as bar:
         for task, result in ctx.executor.map_unordered(verify_pair, tasks):
             bar.update()
             if result is None or result[0] is None:
                 continue
-            F, n_f, n_h, n = result
+            F, n_f, n_h, x1, x2 = result
             if n_f >= max(opts.min_num_inliers, 30) and n_h < opts.max_h_inlier_ratio * n_f:
                 per_camera[camera_of[task.image_id1]][0].append(F)
                 per_camera[camera_of[task.image_id1]][1].append(n_f)
-    for cid, (Fs, weights) in per_camera.items():
+                per_camera[camera_of[task.image_id1]][2].append((x1, x2))
+    for cid, (Fs, weights, points) in per_camera.items():
         cam = cameras[cid]
         K = calibration_matrix(cam.model_id, cam.params)
         found = self_calibrate_focal(Fs, cam.width, cam.height, weights)
@@ -252,6 +278,8 @@ def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
             entry["accepted"] = (found["cost"] < 0.05 and found["sharpness"] >= opts.self_calibration_sharpness
                                  and 0.35 * size < found["focal"] < 7.5 * size)
         if entry["accepted"]:
+            found["focal"] = refine_focal(points, weights, found["focal"], cam.width / 2.0, cam.height / 2.0, opts)
+            entry["refined_focal"] = found["focal"]
             db.update_camera(cid, with_focal(cam.model_id, cam.params, found["focal"]), True)
             ctx.log.info(f"[geometry] camera {cid}: self-calibrated focal {found['focal']:.1f} px "
                          f"(prior {K[0, 0]:.1f} px, {len(Fs)} pairs, sharpness {found['sharpness']:.1f})")

@@ -1,0 +1,189 @@
+"""Features, pairs, matching and two-view verification on synthetic data with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recon import ReconError
+from recon.config import FeatureOptions, GeometryOptions, MatchOptions
+from recon.features import pairs as pairs_mod
+from recon.features.extract import quantise_descriptors, sift_features
+from recon.features.match import match_descriptors
+from recon.features.verify import (
+    CALIBRATED, PANORAMIC, PLANAR, UNCALIBRATED, self_calibrate_focal, verify_matches,
+)
+from recon.geometry import quat_to_rotmat, rotation_angle_deg, skew
+from scipy.spatial.transform import Rotation
+
+
+def blobs_image(seed=0, w=320, h=240):
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = np.full((h, w), 128, np.uint8)
+    for _ in range(120):
+        cv2.circle(img, (int(rng.integers(0, w)), int(rng.integers(0, h))), int(rng.integers(2, 9)),
+                   int(rng.integers(0, 255)), -1)
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def test_keypoints_use_colmap_layout_and_full_size_coordinates():
+    import cv2
+
+    img = blobs_image()
+    kps, desc = sift_features(img, FeatureOptions())
+    assert kps.dtype == np.float32 and kps.shape[1] == 6 and desc.dtype == np.uint8 and desc.shape[1] == 128
+    assert len(kps) > 50
+    # the same image at twice the size, processed at the original size: same keypoints in full-size pixels
+    big = cv2.resize(img, (640, 480), interpolation=cv2.INTER_CUBIC)
+    kps2, _ = sift_features(big, FeatureOptions(max_image_size=320))
+    d = np.linalg.norm(kps2[:, None, :2] / 2 - kps[None, :, :2], axis=2).min(axis=1)
+    assert np.median(d) < 0.5
+    scale = np.sqrt(np.abs(np.linalg.det(kps[:, 2:].reshape(-1, 2, 2))))
+    assert np.all(scale > 0)
+
+
+def test_rootsift_descriptors_are_unit_vectors_like_colmap():
+    rng = np.random.default_rng(0)
+    raw = rng.random((50, 128)).astype(np.float32) * 100
+    q = quantise_descriptors(raw, root_sift=True).astype(float) / 512
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=0.02)
+    expected = np.sqrt(raw / raw.sum(1, keepdims=True))
+    assert np.abs(q - expected).max() < 1.0 / 512 + 1e-6
+
+
+def test_upright_features_have_zero_orientation():
+    kps, _ = sift_features(blobs_image(), FeatureOptions(upright=True))
+    assert np.allclose(kps[:, 3], 0, atol=1e-5) and np.allclose(kps[:, 4], 0, atol=1e-5)
+
+
+def test_max_num_features_is_a_hard_cap():
+    kps, desc = sift_features(blobs_image(), FeatureOptions(max_num_features=40))
+    assert len(kps) == len(desc) <= 40
+
+
+@pytest.mark.parametrize("matcher", ["brute", "flann"])
+def test_mutual_ratio_matching_recovers_a_permutation(matcher):
+    rng = np.random.default_rng(1)
+    d1 = rng.random((500, 128)).astype(np.float32)
+    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+    perm = rng.permutation(500)
+    d2 = d1[perm] + rng.normal(0, 0.01, (500, 128)).astype(np.float32)
+    q1 = np.minimum(255, np.round(d1 * 512)).astype(np.uint8)
+    q2 = np.minimum(255, np.round(np.clip(d2, 0, None) / np.linalg.norm(np.clip(d2, 0, None), axis=1, keepdims=True) * 512)).astype(np.uint8)
+    m = match_descriptors(q1, q2, MatchOptions(matcher=matcher))
+    assert len(m) > 450
+    assert np.all(perm[m[:, 1]] == m[:, 0])
+
+
+def test_ratio_test_rejects_ambiguous_matches():
+    rng = np.random.default_rng(2)
+    d1 = rng.random((100, 128)).astype(np.float32)
+    d2 = np.concatenate([d1, d1])  # every match has an identical twin: ambiguous
+    q = lambda d: np.minimum(255, np.round(d / np.linalg.norm(d, axis=1, keepdims=True) * 512)).astype(np.uint8)
+    assert len(match_descriptors(q(d1), q(d2), MatchOptions())) == 0
+
+
+def synthetic_pair(kind: str, n=400, seed=0, noise=0.3):
+    """Pixel correspondences of two views: 'general' 3D points, 'planar' points, 'rotation' only."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[800, 0, 320], [0, 800, 240], [0, 0, 1.0]])
+    if kind == "planar":
+        X = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), np.full(n, 6.0)]
+    else:
+        X = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 9, n)]
+    R = Rotation.from_euler("xyz", [2, -8, 1], degrees=True).as_matrix()
+    t = np.zeros(3) if kind == "rotation" else np.array([-1.0, 0.1, 0.05])
+    x1 = X @ K.T
+    x1 = x1[:, :2] / x1[:, 2:]
+    x2 = (X @ R.T + t) @ K.T
+    x2 = x2[:, :2] / x2[:, 2:]
+    x1 += rng.normal(0, noise, x1.shape)
+    x2 += rng.normal(0, noise, x2.shape)
+    n_out = n // 5  # 20 % outliers
+    x2[:n_out] = rng.uniform([0, 0], [640, 480], (n_out, 2))
+    matches = np.c_[np.arange(n), np.arange(n)]
+    return x1, x2, matches, K, R, t
+
+
+def test_general_scene_is_calibrated_with_accurate_pose():
+    x1, x2, m, K, R, t = synthetic_pair("general")
+    g = verify_matches(x1, x2, m, K, K, GeometryOptions())
+    assert g.config == CALIBRATED
+    outliers_kept = int((g.inliers[:, 0] < len(m) // 5).sum())  # a random point can lie on its epipolar line
+    assert len(g.inliers) - outliers_kept >= 0.78 * len(m) and outliers_kept <= 3
+    # 0.3 px noise, 44° field of view: rotation about y and translation along x trade off at ~0.1°
+    assert rotation_angle_deg(quat_to_rotmat(g.qvec).T @ R) < 0.25
+    assert np.degrees(np.arccos(np.clip(g.tvec @ t / np.linalg.norm(t), -1, 1))) < 1.0
+    # without trusted intrinsics: F only
+    g = verify_matches(x1, x2, m, None, None, GeometryOptions())
+    assert g.config == UNCALIBRATED and g.qvec is None and g.E is None
+    F_true = np.linalg.inv(K).T @ skew(t) @ R @ np.linalg.inv(K)
+    F = g.F / np.linalg.norm(g.F) * np.sign(g.F.ravel() @ F_true.ravel())
+    assert np.abs(F - F_true / np.linalg.norm(F_true)).max() < 0.01
+
+
+def test_planar_and_pure_rotation_scenes_are_classified():
+    x1, x2, m, K, *_ = synthetic_pair("planar")
+    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == PLANAR
+    x1, x2, m, K, *_ = synthetic_pair("rotation")
+    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == PANORAMIC
+
+
+def test_too_few_matches_is_degenerate():
+    x1, x2, m, K, *_ = synthetic_pair("general", n=10)
+    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == 1
+
+
+def test_self_calibration_recovers_focal_and_detects_degeneracy():
+    rng = np.random.default_rng(3)
+    f, w, h = 900.0, 640, 480
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    Fs = []
+    for _ in range(8):
+        R = Rotation.from_rotvec(rng.normal(0, 0.15, 3)).as_matrix()
+        t = rng.normal(0, 1, 3)
+        Fs.append(np.linalg.inv(K).T @ skew(t) @ R @ np.linalg.inv(K))
+    found = self_calibrate_focal(Fs, w, h, [1.0] * len(Fs))
+    assert abs(found["focal"] - f) / f < 0.01 and found["sharpness"] > 3
+    # cameras on a ring all looking at one point: the focal is not observable
+    poses = []
+    for angle in np.radians([0, 20, 40, 60, 80]):
+        centre = np.array([np.sin(angle), 0.3, -np.cos(angle)]) * 5
+        z = -centre / np.linalg.norm(centre)
+        x = np.cross([0, 1, 0], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        poses.append((R, -R @ centre))
+    Fs = []
+    for (Ri, ti), (Rj, tj) in zip(poses, poses[1:]):
+        Rij = Rj @ Ri.T
+        Fs.append(np.linalg.inv(K).T @ skew(tj - Rij @ ti) @ Rij @ np.linalg.inv(K))
+    assert self_calibrate_focal(Fs, w, h, [1.0] * 4)["sharpness"] < 1.5
+
+
+def test_pair_selection_methods(tmp_path):
+    names = [f"{i:02d}.jpg" for i in range(10)]
+    assert len(pairs_mod.exhaustive_pairs(10)) == 45
+    seq = pairs_mod.sequential_pairs(10, 3)
+    assert (0, 3) in seq and (0, 4) not in seq and len(seq) == 24
+    f = tmp_path / "pairs.txt"
+    f.write_text("# comment\n00.jpg 01.jpg\n01.jpg\t05.jpg\n05.jpg 01.jpg\n")
+    assert pairs_mod.read_pairs_file(f, names) == [(0, 1), (1, 5)]
+    f.write_text("00.jpg missing.jpg\n")
+    with pytest.raises(ReconError, match="line 1: unknown image 'missing.jpg'"):
+        pairs_mod.read_pairs_file(f, names)
+
+
+def test_retrieval_finds_images_that_share_descriptors():
+    rng = np.random.default_rng(4)
+    groups = [rng.random((300, 128)).astype(np.float32) for _ in range(3)]
+    sets = []
+    for g in groups:  # three places, three photographs of each
+        for _ in range(3):
+            d = g[rng.choice(300, 200, replace=False)] + rng.normal(0, 0.02, (200, 128)).astype(np.float32)
+            d = np.clip(d, 0, None)
+            sets.append(np.minimum(255, np.round(d / np.linalg.norm(d, axis=1, keepdims=True) * 512)).astype(np.uint8))
+    pairs = pairs_mod.retrieval_pairs(sets, k=2, vocab_size=16)
+    assert all(i // 3 == j // 3 for i, j in pairs) and len(pairs) == 9
