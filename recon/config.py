@@ -77,6 +77,8 @@ class GeometryOptions:
     min_e_f_inlier_ratio: float = 0.95
     max_h_inlier_ratio: float = 0.8
     panoramic_max_angle_deg: float = 1.0  # planar pairs whose baseline/depth is below this angle: pure rotation
+    guided_matching: bool = True  # re-match weakly verified pairs along their epipolar lines
+    guided_below: int = 200  # ... those with fewer inliers than this
     self_calibrate: bool = True  # estimate an untrusted focal from the fundamental matrices
     self_calibration_sharpness: float = 3.0  # cost at focal ×/÷ 1.5 over the minimum needed to accept
 

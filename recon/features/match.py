@@ -48,7 +48,7 @@ def match_brute(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarra
         better = col_s > col_best_s
         col_best_s[better] = col_s[better]
         col_best_i[better] = col_i[better] + start
-    return _filter(best_j, best_s, second_s, col_best_i, opts)
+    return match_filter(best_j, best_s, second_s, col_best_i, opts)
 
 
 def match_flann(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
@@ -65,10 +65,10 @@ def match_flann(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarra
         for b in matcher.knnMatch(d2, d1, k=1):
             if b:
                 col_best_i[b[0].queryIdx] = b[0].trainIdx
-    return _filter(best_j, best_s, second_s, col_best_i, opts)
+    return match_filter(best_j, best_s, second_s, col_best_i, opts)
 
 
-def _filter(best_j, best_s, second_s, col_best_i, opts: MatchOptions) -> np.ndarray:
+def match_filter(best_j, best_s, second_s, col_best_i, opts: MatchOptions) -> np.ndarray:
     angle1 = np.arccos(np.clip(best_s, -1, 1))
     angle2 = np.arccos(np.clip(second_s, -1, 1))
     keep = (angle1 <= opts.max_distance) & (angle1 < opts.ratio * angle2)

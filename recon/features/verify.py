@@ -22,7 +22,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from recon.camera import calibration_matrix, with_focal
-from recon.config import GeometryOptions
+from recon.config import GeometryOptions, MatchOptions
+from recon.features.match import match_filter, unit_descriptors
 from recon.geometry import rotmat_to_quat
 from recon.geometry.two_view import essential_from_pose, refine_relative_pose, sampson_errors
 from recon.io.database import Database, TwoViewGeometry, pair_id, pair_ids
@@ -200,6 +201,7 @@ class VerifyTask:
     K2: np.ndarray | None
     options: GeometryOptions
     fundamental_only: bool = False
+    match_options: MatchOptions | None = None
 
 
 _cache: OrderedDict = OrderedDict()
@@ -215,6 +217,40 @@ def _keypoints(database: str, image_id: int) -> np.ndarray:
     return _cache[key]
 
 
+def guided_matches(p1, p2, desc1, desc2, F, max_error: float, opts: MatchOptions) -> np.ndarray:
+    """Mutual ratio-test matches among the descriptor pairs within ``max_error`` px (Sampson) of F."""
+    d1, d2 = unit_descriptors(desc1), unit_descriptors(desc2)
+    x1 = np.c_[p1, np.ones(len(p1))]
+    x2 = np.c_[p2, np.ones(len(p2))]
+    Fx1 = x1 @ F.T  # epipolar lines in image 2
+    Ftx2 = x2 @ F
+    n, m = len(d1), len(d2)
+    best_j = np.zeros(n, np.int64)
+    best_s = np.full(n, -1.0, np.float32)
+    second_s = np.full(n, -1.0, np.float32)
+    col_best_s = np.full(m, -np.inf, np.float32)
+    col_best_i = np.zeros(m, np.int64)
+    for start in range(0, n, 1024):
+        rows = slice(start, start + 1024)
+        num = Fx1[rows] @ x2.T
+        den = (Fx1[rows, 0:1] ** 2 + Fx1[rows, 1:2] ** 2) + (Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)[None]
+        allowed = num**2 < max_error**2 * den
+        sim = np.where(allowed, d1[rows] @ d2.T, -1.0).astype(np.float32)
+        r = np.arange(len(sim))
+        j = sim.argmax(1)
+        top = sim[r, j]
+        col_i = sim.argmax(0)
+        col_s = sim[col_i, np.arange(m)]
+        sim[r, j] = -1.0
+        best_j[rows], best_s[rows], second_s[rows] = j, top, sim.max(1)
+        better = col_s > col_best_s
+        col_best_s[better] = col_s[better]
+        col_best_i[better] = col_i[better] + start
+    valid = best_s > -1
+    out = match_filter(best_j, best_s, second_s, col_best_i, opts)
+    return out[valid[out[:, 0]]]
+
+
 def verify_pair(task: VerifyTask):
     with Database(task.database, readonly=True) as db:
         matches = db.read_matches(task.image_id1, task.image_id2)
@@ -227,7 +263,17 @@ def verify_pair(task: VerifyTask):
         _, h_mask = estimate_homography(x1, x2, task.options)
         keep = np.nonzero(f_mask)[0][:: max(1, int(f_mask.sum()) // 300)]  # a sample for focal refinement
         return F, int(f_mask.sum()), int(h_mask.sum()), x1[keep], x2[keep]
-    return verify_matches(p1, p2, matches, task.K1, task.K2, task.options)
+    geom = verify_matches(p1, p2, matches, task.K1, task.K2, task.options)
+    if (task.options.guided_matching and task.match_options is not None and geom.F is not None
+            and geom.config in (CALIBRATED, UNCALIBRATED) and len(geom.inliers) < task.options.guided_below):
+        with Database(task.database, readonly=True) as db:
+            desc1, desc2 = db.read_descriptors(task.image_id1), db.read_descriptors(task.image_id2)
+        guided = guided_matches(p1, p2, desc1, desc2, geom.F, task.options.max_error, task.match_options)
+        if len(guided) > len(geom.inliers):
+            regeom = verify_matches(p1, p2, guided, task.K1, task.K2, task.options)
+            if regeom.config in (CALIBRATED, UNCALIBRATED) and len(regeom.inliers) > len(geom.inliers):
+                geom = regeom
+    return geom
 
 
 def clear(ws: Workspace) -> None:
@@ -306,7 +352,7 @@ def run(ctx) -> dict:
             return calibration_matrix(cam.model_id, cam.params) if cam.prior_focal_length else None
 
         todo = [
-            VerifyTask(str(ws.database_path), a, b, K(a), K(b), opts)
+            VerifyTask(str(ws.database_path), a, b, K(a), K(b), opts, match_options=ctx.options.matches)
             for a, b in pairs
             if pair_id(a, b) not in done
         ]
