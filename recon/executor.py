@@ -48,15 +48,40 @@ def _init_worker() -> None:
 
 
 def _measured(fn: Callable, item):
+    """fn(item) and the peak memory of this worker while it ran."""
+    reset_peak_rss()
     return fn(item), peak_rss_mb()
 
 
 class LocalExecutor:
-    """A process pool; results come back in completion order with the peak memory of the workers."""
+    """A process pool, started on first use and kept for the whole run (``close`` ends it); results come
+    back in completion order, with the peak memory of the workers."""
 
     def __init__(self, workers: int = 0):
         self.workers = default_workers(workers)
         self.worker_peak_mb = 0.0
+        self._pool: ProcessPoolExecutor | None = None
+        self._saved_env: dict | None = None
+
+    def _get_pool(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            # one thread per worker process: the pool provides the parallelism. Workers start on demand,
+            # so the variables stay set (for children only: this process's BLAS is loaded) until close().
+            self._saved_env = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
+            os.environ.update(_SINGLE_THREAD_ENV)
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_init_worker)
+        return self._pool
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            for key, value in (self._saved_env or {}).items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
 
     def map_unordered(self, fn: Callable, items: Iterable) -> Iterator[tuple[object, object]]:
         """Yields (item, fn(item)) as units finish; at most 2 × workers units are in flight."""
@@ -67,22 +92,7 @@ class LocalExecutor:
                 self.worker_peak_mb = max(self.worker_peak_mb, peak)
                 yield item, result
             return
-        context = mp.get_context("spawn")
-        # one thread per worker process: the pool provides the parallelism. Workers start on demand,
-        # so the variables stay set (for children only: this process's BLAS is already loaded) until the end.
-        saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
-        os.environ.update(_SINGLE_THREAD_ENV)
-        try:
-            with ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_worker) as pool:
-                yield from self._stream(pool, fn, items)
-        finally:
-            for key, value in saved.items():
-                if value is None:
-                    os.environ.pop(key, None)
-                else:
-                    os.environ[key] = value
-
-    def _stream(self, pool, fn, items):
+        pool = self._get_pool()
         pending = {}
         queue = iter(items)
         for item in queue:

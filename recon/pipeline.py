@@ -17,7 +17,6 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from recon import ReconError, __version__
 from recon.config import RunOptions
@@ -125,15 +124,26 @@ def run_pipeline(ctx: Context, until: str | None = None) -> dict:
     if until is not None and until not in names:
         raise ReconError(f"unknown stage {until!r} (stages: {', '.join(names)})")
     last = names.index(until) if until else len(stages) - 1
-    ws, log = ctx.workspace, ctx.log
+    ws = ctx.workspace
     state = ws.read_state()
     summary = ws.read_summary()
     summary.update({"recon_version": __version__, "workspace": str(ws.root), "options": ctx.options.to_dict()})
     summary.setdefault("stages", {})
+    try:
+        _run_stages(ctx, stages[: last + 1], state, summary)
+    finally:
+        ctx.executor.close()
+    ws.write_state(state)
+    ws.write_summary(summary)
+    return summary
+
+
+def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -> None:
+    ws, log = ctx.workspace, ctx.log
     upstream = ""
-    for index, stage in enumerate(stages[: last + 1]):
+    for index, stage in enumerate(stages):
         if stage.run is None:
-            for later in stages[index : last + 1]:
+            for later in stages[index:]:
                 log.info(f"[{later.name}] not available: not built yet (tracked in issue {later.issue})")
                 summary["stages"][later.name] = {"status": "not_available", "issue": later.issue}
                 state.pop(later.name, None)
@@ -181,9 +191,6 @@ def run_pipeline(ctx: Context, until: str | None = None) -> dict:
         ws.write_summary(summary)
         log.info(f"[{stage.name}] done in {wall:.1f} s: " + ", ".join(f"{k}={v}" for k, v in _flat(counts)))
         upstream = fp
-    ws.write_state(state)
-    ws.write_summary(summary)
-    return summary
 
 
 def _flat(counts: dict):
@@ -212,6 +219,3 @@ def workspace_info(ws: Workspace) -> list[dict]:
         )
     return rows
 
-
-def images_root(ws: Workspace) -> Path:
-    return ws.images_dir

@@ -124,6 +124,7 @@ def clear(ws: Workspace) -> None:
 
 def run(ctx) -> dict:
     ws, opts = ctx.workspace, ctx.options.matches
+    _cache.clear()  # in-process runs: features may have changed since the last run (worker pools are per run)
     pairs = ws.read_pairs()
     with ws.database() as db:
         ids = {im.name: im.image_id for im in db.images()}

@@ -339,6 +339,7 @@ def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
 
 def run(ctx) -> dict:
     ws, opts = ctx.workspace, ctx.options.geometry
+    _cache.clear()  # in-process runs: features may have changed since the last run (worker pools are per run)
     with ws.database() as db:
         images = db.images()
         pairs = [pair_ids(pid) for pid in sorted(db.matched_pair_ids())]
