@@ -25,30 +25,42 @@ def unit_descriptors(desc: np.ndarray) -> np.ndarray:
     return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
 
 
-def match_brute(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
-    """Matches (k, 2) of indices into d1, d2 (unit float32 rows)."""
-    n, m = len(d1), len(d2)
-    if n < 2 or m < 2:
-        return np.zeros((0, 2), np.uint32)
-    best_j = np.empty(n, np.int64)
-    best_s = np.empty(n, np.float32)
-    second_s = np.empty(n, np.float32)
-    col_best_s = np.full(m, -np.inf, np.float32)
-    col_best_i = np.zeros(m, np.int64)
-    for start in range(0, n, _BLOCK):
-        s = d1[start : start + _BLOCK] @ d2.T
+class BestMatches:
+    """Row-wise best and second-best and column-wise best of a similarity matrix fed in blocks of rows."""
+
+    def __init__(self, n: int, m: int):
+        self.best_j = np.zeros(n, np.int64)
+        self.best_s = np.full(n, -1.0, np.float32)
+        self.second_s = np.full(n, -1.0, np.float32)
+        self.col_best_s = np.full(m, -np.inf, np.float32)
+        self.col_best_i = np.zeros(m, np.int64)
+
+    def add(self, start: int, s: np.ndarray) -> None:
+        """Rows ``start : start + len(s)`` of the similarity matrix (overwritten)."""
         rows = np.arange(len(s))
         j = s.argmax(axis=1)
         top = s[rows, j]
         col_i = s.argmax(axis=0)
-        col_s = s[col_i, np.arange(m)]
+        col_s = s[col_i, np.arange(s.shape[1])]
         s[rows, j] = -np.inf  # the second best is the best of the rest
         block = slice(start, start + len(s))
-        best_j[block], best_s[block], second_s[block] = j, top, s.max(axis=1)
-        better = col_s > col_best_s
-        col_best_s[better] = col_s[better]
-        col_best_i[better] = col_i[better] + start
-    return match_filter(best_j, best_s, second_s, col_best_i, opts)
+        self.best_j[block], self.best_s[block], self.second_s[block] = j, top, s.max(axis=1)
+        better = col_s > self.col_best_s
+        self.col_best_s[better] = col_s[better]
+        self.col_best_i[better] = col_i[better] + start
+
+    def matches(self, opts: MatchOptions) -> np.ndarray:
+        return match_filter(self.best_j, self.best_s, self.second_s, self.col_best_i, opts)
+
+
+def match_brute(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
+    """Matches (k, 2) of indices into d1, d2 (unit float32 rows)."""
+    if len(d1) < 2 or len(d2) < 2:
+        return np.zeros((0, 2), np.uint32)
+    best = BestMatches(len(d1), len(d2))
+    for start in range(0, len(d1), _BLOCK):
+        best.add(start, d1[start : start + _BLOCK] @ d2.T)
+    return best.matches(opts)
 
 
 def match_flann(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:

@@ -23,7 +23,7 @@ from scipy.sparse.csgraph import connected_components
 
 from recon.camera import calibration_matrix, with_focal
 from recon.config import GeometryOptions, MatchOptions
-from recon.features.match import match_filter, unit_descriptors
+from recon.features.match import BestMatches, unit_descriptors
 from recon.geometry import rotmat_to_quat
 from recon.geometry.two_view import essential_from_pose, refine_relative_pose, sampson_errors
 from recon.io.database import Database, TwoViewGeometry, pair_id, pair_ids
@@ -224,31 +224,15 @@ def guided_matches(p1, p2, desc1, desc2, F, max_error: float, opts: MatchOptions
     x2 = np.c_[p2, np.ones(len(p2))]
     Fx1 = x1 @ F.T  # epipolar lines in image 2
     Ftx2 = x2 @ F
-    n, m = len(d1), len(d2)
-    best_j = np.zeros(n, np.int64)
-    best_s = np.full(n, -1.0, np.float32)
-    second_s = np.full(n, -1.0, np.float32)
-    col_best_s = np.full(m, -np.inf, np.float32)
-    col_best_i = np.zeros(m, np.int64)
-    for start in range(0, n, 1024):
+    best = BestMatches(len(d1), len(d2))
+    for start in range(0, len(d1), 1024):
         rows = slice(start, start + 1024)
         num = Fx1[rows] @ x2.T
         den = (Fx1[rows, 0:1] ** 2 + Fx1[rows, 1:2] ** 2) + (Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)[None]
-        allowed = num**2 < max_error**2 * den
-        sim = np.where(allowed, d1[rows] @ d2.T, -1.0).astype(np.float32)
-        r = np.arange(len(sim))
-        j = sim.argmax(1)
-        top = sim[r, j]
-        col_i = sim.argmax(0)
-        col_s = sim[col_i, np.arange(m)]
-        sim[r, j] = -1.0
-        best_j[rows], best_s[rows], second_s[rows] = j, top, sim.max(1)
-        better = col_s > col_best_s
-        col_best_s[better] = col_s[better]
-        col_best_i[better] = col_i[better] + start
-    valid = best_s > -1
-    out = match_filter(best_j, best_s, second_s, col_best_i, opts)
-    return out[valid[out[:, 0]]]
+        allowed = num**2 < max_error**2 * den  # Sampson distance below max_error
+        best.add(start, np.where(allowed, d1[rows] @ d2.T, -1.0).astype(np.float32))
+    out = best.matches(opts)
+    return out[best.best_s[out[:, 0]] > -1]  # rows with no candidate near their epipolar line
 
 
 def verify_pair(task: VerifyTask):
