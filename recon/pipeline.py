@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 from recon import ReconError, __version__
 from recon.config import RunOptions
-from recon.executor import LocalExecutor, default_workers, peak_rss_mb, reset_peak_rss
+from recon.executor import LocalExecutor, peak_rss_mb, reset_peak_rss
 from recon.workspace import Workspace, now
 
 
@@ -37,10 +37,6 @@ class Context:
     def __post_init__(self):
         if self.executor is None:
             self.executor = LocalExecutor(self.options.workers)
-
-    @property
-    def workers(self) -> int:
-        return default_workers(self.options.workers)
 
     def progress(self, total: int, desc: str):
         """A progress bar with ETA on stderr; silent with --quiet or when stderr is not a terminal."""

@@ -58,18 +58,6 @@ class Workspace:
     def log_path(self) -> Path:
         return self.root / "log.txt"
 
-    @property
-    def sparse_dir(self) -> Path:
-        return self.root / "sparse"
-
-    @property
-    def dense_dir(self) -> Path:
-        return self.root / "dense"
-
-    @property
-    def mesh_dir(self) -> Path:
-        return self.root / "mesh"
-
     # lifecycle -------------------------------------------------------------------------------
     def create(self, images_dir: Path) -> None:
         """Create the workspace for ``images_dir``, or reopen it when it was made for the same folder."""
