@@ -7,14 +7,13 @@ images with very many features.
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from recon.config import MatchOptions
-from recon.io.database import Database, pair_id
+from recon.io.database import clear_read_cache, pair_id, read_cached
 from recon.workspace import Workspace
 
 _BLOCK = 2048
@@ -106,25 +105,11 @@ class MatchTask:
     options: MatchOptions
 
 
-_cache: OrderedDict = OrderedDict()
-
-
-def _descriptors(database: str, image_id: int) -> np.ndarray:
-    key = (database, image_id)
-    if key in _cache:
-        _cache.move_to_end(key)
-        return _cache[key]
-    with Database(database, readonly=True) as db:
-        desc = db.read_descriptors(image_id)
-    _cache[key] = desc
-    while len(_cache) > 64:
-        _cache.popitem(last=False)
-    return desc
-
-
 def match_pair(task: MatchTask) -> np.ndarray:
     return match_descriptors(
-        _descriptors(task.database, task.image_id1), _descriptors(task.database, task.image_id2), task.options
+        read_cached(task.database, "descriptors", task.image_id1),
+        read_cached(task.database, "descriptors", task.image_id2),
+        task.options,
     )
 
 
@@ -136,7 +121,7 @@ def clear(ws: Workspace) -> None:
 
 def run(ctx) -> dict:
     ws, opts = ctx.workspace, ctx.options.matches
-    _cache.clear()  # in-process runs: features may have changed since the last run (worker pools are per run)
+    clear_read_cache()  # in-process runs: features may have changed since the last run (pools are per run)
     pairs = ws.read_pairs()
     with ws.database() as db:
         ids = {im.name: im.image_id for im in db.images()}

@@ -12,7 +12,6 @@ A camera whose focal length is only the 1.2 × size guess is self-calibrated fir
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
@@ -26,7 +25,7 @@ from recon.config import GeometryOptions, MatchOptions
 from recon.features.match import BestMatches, unit_descriptors
 from recon.geometry import rotmat_to_quat
 from recon.geometry.two_view import essential_from_pose, refine_relative_pose, sampson_errors
-from recon.io.database import Database, TwoViewGeometry, pair_id, pair_ids
+from recon.io.database import Database, TwoViewGeometry, clear_read_cache, pair_id, pair_ids, read_cached
 from recon.workspace import Workspace
 
 UNDEFINED, DEGENERATE, CALIBRATED, UNCALIBRATED, PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC = 0, 1, 2, 3, 4, 5, 6
@@ -204,17 +203,8 @@ class VerifyTask:
     match_options: MatchOptions | None = None
 
 
-_cache: OrderedDict = OrderedDict()
-
-
-def _keypoints(database: str, image_id: int) -> np.ndarray:
-    key = (database, image_id)
-    if key not in _cache:
-        with Database(database, readonly=True) as db:
-            _cache[key] = db.read_keypoints(image_id)[:, :2].astype(np.float64)
-        while len(_cache) > 256:
-            _cache.popitem(last=False)
-    return _cache[key]
+def _points(database: str, image_id: int) -> np.ndarray:
+    return read_cached(database, "keypoints", image_id)[:, :2].astype(np.float64)
 
 
 def guided_matches(p1, p2, desc1, desc2, F, max_error: float, opts: MatchOptions) -> np.ndarray:
@@ -238,7 +228,7 @@ def guided_matches(p1, p2, desc1, desc2, F, max_error: float, opts: MatchOptions
 def verify_pair(task: VerifyTask):
     with Database(task.database, readonly=True) as db:
         matches = db.read_matches(task.image_id1, task.image_id2)
-    p1, p2 = _keypoints(task.database, task.image_id1), _keypoints(task.database, task.image_id2)
+    p1, p2 = _points(task.database, task.image_id1), _points(task.database, task.image_id2)
     if task.fundamental_only:
         if len(matches) < task.options.min_num_inliers:
             return None
@@ -250,8 +240,8 @@ def verify_pair(task: VerifyTask):
     geom = verify_matches(p1, p2, matches, task.K1, task.K2, task.options)
     if (task.options.guided_matching and task.match_options is not None and geom.F is not None
             and geom.config in (CALIBRATED, UNCALIBRATED) and len(geom.inliers) < task.options.guided_below):
-        with Database(task.database, readonly=True) as db:
-            desc1, desc2 = db.read_descriptors(task.image_id1), db.read_descriptors(task.image_id2)
+        desc1 = read_cached(task.database, "descriptors", task.image_id1)
+        desc2 = read_cached(task.database, "descriptors", task.image_id2)
         guided = guided_matches(p1, p2, desc1, desc2, geom.F, task.options.max_error, task.match_options)
         if len(guided) > len(geom.inliers):
             regeom = verify_matches(p1, p2, guided, task.K1, task.K2, task.options)
@@ -323,7 +313,7 @@ def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
 
 def run(ctx) -> dict:
     ws, opts = ctx.workspace, ctx.options.geometry
-    _cache.clear()  # in-process runs: features may have changed since the last run (worker pools are per run)
+    clear_read_cache()  # in-process runs: features may have changed since the last run (pools are per run)
     with ws.database() as db:
         images = db.images()
         pairs = [pair_ids(pid) for pid in sorted(db.matched_pair_ids())]

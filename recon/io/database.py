@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import sqlite3
+from collections import OrderedDict
 import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -286,3 +287,25 @@ class Database:
     def clear_two_view_geometries(self) -> None:
         with self.transaction() as c:
             c.execute("DELETE FROM two_view_geometries")
+
+
+_read_cache: OrderedDict = OrderedDict()
+
+
+def read_cached(database: str, kind: str, image_id: int, capacity: int = 128) -> np.ndarray:
+    """Keypoints (``kind = "keypoints"``) or descriptors of one image, through a per-process LRU cache,
+    for workers that read the same images for many pairs. ``clear_read_cache`` before features change."""
+    key = (database, kind, image_id)
+    if key in _read_cache:
+        _read_cache.move_to_end(key)
+        return _read_cache[key]
+    with Database(database, readonly=True) as db:
+        value = db.read_keypoints(image_id) if kind == "keypoints" else db.read_descriptors(image_id)
+    _read_cache[key] = value
+    while len(_read_cache) > capacity:
+        _read_cache.popitem(last=False)
+    return value
+
+
+def clear_read_cache() -> None:
+    _read_cache.clear()
