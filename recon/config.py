@@ -85,9 +85,26 @@ class GeometryOptions:
 
 @dataclass
 class SfmOptions:
-    """Incremental SfM (not built yet)."""
+    """Incremental SfM with our bundle adjustment; thresholds in pixels and degrees."""
 
-    min_num_matches: int = 15
+    max_reproj_error: float = 4.0
+    min_tri_angle_deg: float = 1.5
+    init_min_inliers: int = 50
+    init_min_tri_angle_deg: float = 4.0
+    init_max_candidates: int = 30
+    abs_pose_min_inliers: int = 30
+    abs_pose_min_inlier_ratio: float = 0.25
+    max_register_trials: int = 5  # next-best candidates tried per step
+    max_tries_per_image: int = 2
+    local_ba_images: int = 6
+    global_ba_growth: float = 1.2  # global BA when the model grew by this factor
+    ba_loss_scale: float = 1.0
+    ba_max_iterations: int = 30
+    refine_focal: bool = True
+    refine_extra: bool = True  # distortion parameters
+    fix_intrinsics: bool = False
+    min_model_size: int = 3
+    max_models: int = 10
 
 
 @dataclass

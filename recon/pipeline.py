@@ -63,6 +63,7 @@ def _clear_nothing(_ws: Workspace) -> None:
 def _stages() -> list[Stage]:
     from recon import ingest
     from recon.features import extract, match, pairs, verify
+    from recon.sfm import stage as sfm
 
     return [
         Stage("ingest", "ingest", ingest.run, ingest.clear, extra_fingerprint=ingest.folder_listing),
@@ -70,7 +71,7 @@ def _stages() -> list[Stage]:
         Stage("pairs", "pairs", pairs.run, pairs.clear, extra_fingerprint=pairs.pairs_file_digest),
         Stage("matches", "matches", match.run, match.clear),
         Stage("geometry", "geometry", verify.run, verify.clear),
-        Stage("sfm", "sfm", None, _clear_nothing, issue="#4 incremental SfM"),
+        Stage("sfm", "sfm", sfm.run, sfm.clear),
         Stage("dense", "dense", None, _clear_nothing, issue="#7 dense reconstruction"),
         Stage("fusion", "dense", None, _clear_nothing, issue="#7 dense reconstruction"),
         Stage("mesh", "mesh", None, _clear_nothing, issue="#7 meshing"),

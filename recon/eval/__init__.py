@@ -1,0 +1,1 @@
+"""Evaluation: camera poses against ground truth (more metrics to come: clouds, stereo)."""

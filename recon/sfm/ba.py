@@ -1,0 +1,205 @@
+"""Bundle adjustment: sparse Levenberg–Marquardt with analytic Jacobians and the Schur complement.
+
+Unknowns: image poses ``cam_from_world`` (R, t; updated as R ← exp([δθ]) R, t ← exp([δθ]) t + δt),
+3D points, and per camera the free intrinsics (focal, optionally distortion; principal point fixed).
+Residuals are reprojection errors in pixels under a Cauchy loss of scale ``loss_scale`` (iteratively
+reweighted). Each iteration eliminates the points (3×3 blocks) and solves the reduced camera system
+with a dense Cholesky factorisation (sparse conjugate gradients, block-Jacobi preconditioned, above
+``dense_limit`` unknowns).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg import cho_factor, cho_solve
+from scipy.sparse.linalg import LinearOperator, cg
+from scipy.spatial.transform import Rotation
+
+from recon.camera.projection import project
+
+
+@dataclass
+class BAProblem:
+    """Arrays describing one problem; ``R, t, points, unified`` are updated in place by ``solve``."""
+
+    R: np.ndarray  # (n_images, 3, 3) cam_from_world
+    t: np.ndarray  # (n_images, 3)
+    points: np.ndarray  # (n_points, 3)
+    unified: np.ndarray  # (n_cameras, 8) see recon.camera.projection
+    param_maps: list[np.ndarray]  # per camera: (8, k) free-parameter map (k may be 0)
+    obs_image: np.ndarray  # (N,) image index of each observation
+    obs_point: np.ndarray  # (N,) point index
+    obs_xy: np.ndarray  # (N, 2) pixels
+    image_camera: np.ndarray  # (n_images,) camera index of each image
+    variable_images: np.ndarray  # (n_images,) bool
+    variable_points: np.ndarray | None = None  # (n_points,) bool, default all
+
+
+@dataclass
+class BAOptions:
+    loss_scale: float = 1.0  # pixels
+    max_iterations: int = 50
+    function_tolerance: float = 1e-6
+    dense_limit: int = 4000
+
+
+@dataclass
+class BAReport:
+    initial_cost: float
+    final_cost: float
+    iterations: int
+    seconds: float
+    history: list[float] = field(default_factory=list)
+
+
+def _cost(r2: np.ndarray, s2: float) -> float:
+    return float(s2 * np.log1p(r2 / s2).sum())
+
+
+def _residuals(p: BAProblem):
+    Xc = np.einsum("nij,nj->ni", p.R[p.obs_image], p.points[p.obs_point]) + p.t[p.obs_image]
+    pix = project(Xc, p.unified[p.image_camera[p.obs_image]])
+    return pix - p.obs_xy
+
+
+def reprojection_errors(p: BAProblem) -> np.ndarray:
+    return np.linalg.norm(_residuals(p), axis=1)
+
+
+def total_cost(p: BAProblem, options: BAOptions | None = None) -> float:
+    s2 = (options or BAOptions()).loss_scale ** 2
+    return _cost((_residuals(p) ** 2).sum(1), s2)
+
+
+def _skew_batch(v: np.ndarray) -> np.ndarray:
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
+
+
+def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
+    """Run LM until the relative cost decrease is below ``function_tolerance``."""
+    options = options or BAOptions()
+    t0 = time.perf_counter()
+    s2 = options.loss_scale**2
+    n_img, n_pt, n_cam = len(p.R), len(p.points), len(p.unified)
+    var_pt = np.ones(n_pt, bool) if p.variable_points is None else p.variable_points
+    # camera-side variable layout: 6 per variable image, k per camera with free intrinsics
+    pose_col = -np.ones(n_img, np.int64)
+    pose_col[p.variable_images] = 6 * np.arange(p.variable_images.sum())
+    n_c = 6 * int(p.variable_images.sum())
+    intr_col = -np.ones(n_cam, np.int64)
+    intr_k = np.array([m.shape[1] for m in p.param_maps])
+    for c in range(n_cam):
+        if intr_k[c]:
+            intr_col[c] = n_c
+            n_c += intr_k[c]
+    pt_col = -np.ones(n_pt, np.int64)
+    pt_col[var_pt] = np.arange(var_pt.sum())
+    n_p = int(var_pt.sum())
+
+    oi, op = p.obs_image, p.obs_point
+    oc = p.image_camera[oi]
+    residual = _residuals(p)
+    cost = _cost((residual**2).sum(1), s2)
+    report = BAReport(cost, cost, 0, 0.0, [cost])
+    lam = 1e-4
+    for iteration in range(options.max_iterations):
+        R_o = p.R[oi]
+        Xc = np.einsum("nij,nj->ni", R_o, p.points[op]) + p.t[oi]
+        pix, J_X, J_U = project(Xc, p.unified[oc], jacobians=True)
+        r = pix - p.obs_xy
+        w = 1.0 / (1.0 + (r**2).sum(1) / s2)  # IRLS weights of the Cauchy loss
+        J_pose = np.concatenate([J_X @ -_skew_batch(Xc), J_X], axis=2)  # (N, 2, 6)
+        J_pt = J_X @ R_o  # (N, 2, 3)
+        # camera-side Jacobian as a sparse (2N, n_c) matrix
+        rows, cols, vals = [], [], []
+        obs_rows = np.arange(2 * len(oi)).reshape(-1, 2)
+        m = pose_col[oi] >= 0
+        if m.any():
+            rr = np.repeat(obs_rows[m][:, :, None], 6, axis=2)
+            cc = np.repeat((pose_col[oi[m]][:, None] + np.arange(6))[:, None, :], 2, axis=1)
+            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(J_pose[m].ravel())
+        for c in np.nonzero(intr_k)[0]:
+            m = oc == c
+            k = intr_k[c]
+            J_i = J_U[m] @ p.param_maps[c]
+            rr = np.repeat(obs_rows[m][:, :, None], k, axis=2)
+            cc = np.broadcast_to(intr_col[c] + np.arange(k), rr.shape)
+            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(J_i.ravel())
+        Jc = sp.csr_matrix(
+            (np.concatenate(vals) if vals else [], (np.concatenate(rows) if rows else [], np.concatenate(cols) if cols else [])),
+            shape=(2 * len(oi), n_c),
+        )
+        wr = np.repeat(w, 2)
+        rv = r.ravel()
+        mp = pt_col[op] >= 0
+        # point side: Jp as sparse (2N, 3 n_p)
+        rr = np.repeat(obs_rows[mp][:, :, None], 3, axis=2)
+        cc = np.repeat((3 * pt_col[op[mp]][:, None] + np.arange(3))[:, None, :], 2, axis=1)
+        Jp = sp.csr_matrix((J_pt[mp].ravel(), (rr.ravel(), cc.ravel())), shape=(2 * len(oi), 3 * n_p))
+        WJc = Jc.multiply(wr[:, None]).tocsr()
+        U = (Jc.T @ WJc).toarray()
+        g_c = WJc.T @ rv
+        V = np.zeros((n_p, 3, 3))
+        np.add.at(V, pt_col[op[mp]], np.einsum("nki,nkj,n->nij", J_pt[mp], J_pt[mp], w[mp]))
+        g_p = np.zeros((n_p, 3))
+        np.add.at(g_p, pt_col[op[mp]], np.einsum("nki,nk,n->ni", J_pt[mp], r[mp], w[mp]))
+        Wcp = (WJc.T @ Jp).tocsr()  # (n_c, 3 n_p)
+        while True:
+            Ud = U + lam * np.diag(np.maximum(np.diag(U), 1e-9))
+            Vd = V + lam * np.maximum(np.einsum("nii->ni", V), 1e-9)[:, :, None] * np.eye(3)
+            Vinv = np.linalg.inv(Vd)
+            Vinv_sp = sp.block_diag(list(Vinv), format="csr") if n_p else sp.csr_matrix((0, 0))
+            WV = Wcp @ Vinv_sp
+            S = Ud - (WV @ Wcp.T).toarray()
+            rhs = -(g_c - WV @ g_p.ravel())
+            try:
+                if n_c <= options.dense_limit:
+                    dc = cho_solve(cho_factor(S), rhs) if n_c else np.zeros(0)
+                else:
+                    pre = 1.0 / np.maximum(np.diag(S), 1e-12)
+                    dc, _ = cg(S, rhs, M=LinearOperator(S.shape, lambda x: pre * x), maxiter=500)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            dp = np.einsum("nij,nj->ni", Vinv, -g_p - (Wcp.T @ dc).reshape(-1, 3))
+            saved = (p.R.copy(), p.t.copy(), p.points.copy(), p.unified.copy())
+            _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col)
+            new_residual = _residuals(p)
+            new_cost = _cost((new_residual**2).sum(1), s2)
+            if np.isfinite(new_cost) and new_cost < cost:
+                lam = max(lam / 3, 1e-12)
+                break
+            p.R[:], p.t[:], p.points[:], p.unified[:] = saved
+            lam *= 4
+            if lam > 1e12:
+                new_cost = cost
+                break
+        report.iterations = iteration + 1
+        decrease = (cost - new_cost) / max(cost, 1e-300)
+        cost = new_cost
+        report.history.append(cost)
+        if decrease < options.function_tolerance:
+            break
+    report.final_cost = cost
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col) -> None:
+    for i in np.nonzero(pose_col >= 0)[0]:
+        d = dc[pose_col[i] : pose_col[i] + 6]
+        dR = Rotation.from_rotvec(d[:3]).as_matrix()
+        p.R[i] = dR @ p.R[i]
+        p.t[i] = dR @ p.t[i] + d[3:]
+    for c in np.nonzero(intr_k)[0]:
+        p.unified[c] += p.param_maps[c] @ dc[intr_col[c] : intr_col[c] + intr_k[c]]
+    var = pt_col >= 0
+    p.points[var] += dp[pt_col[var]]

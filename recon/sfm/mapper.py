@@ -1,0 +1,381 @@
+"""Incremental mapper: initial pair, next-best-view registration, triangulation, local/global BA.
+
+Inputs are image indices 0..n-1 with their keypoints (pixels, COLMAP convention), cameras
+(COLMAP model id + unified intrinsics, see ``recon.camera.projection``) and verified inlier matches.
+Poses are ``cam_from_world``. Every model found is returned, largest first, with a reason for each
+image that stayed out.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from recon.camera.projection import EXTRA_PARAMS, FOCAL_PARAMS, param_map, project, unproject
+from recon.config import SfmOptions
+from recon.sfm.ba import BAOptions, BAProblem, solve
+from recon.sfm.tracks import Tracks, build_tracks
+
+CALIBRATED, UNCALIBRATED, PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC = 2, 3, 4, 5, 6
+
+
+@dataclass
+class SfmInput:
+    keypoints: list[np.ndarray]  # per image (n_i, 2) pixels
+    image_camera: np.ndarray  # (n_images,) camera index
+    camera_models: list[int]  # COLMAP model id per camera
+    camera_unified: np.ndarray  # (n_cameras, 8) initial intrinsics
+    geometries: dict  # (i, j) image indices -> recon.io.database.TwoViewGeometry (inliers index i, j)
+
+
+@dataclass
+class Model:
+    """One reconstruction: registered poses, triangulated tracks and their active observations."""
+
+    unified: np.ndarray
+    R: dict[int, np.ndarray] = field(default_factory=dict)
+    t: dict[int, np.ndarray] = field(default_factory=dict)
+    points: dict[int, np.ndarray] = field(default_factory=dict)  # track id -> xyz
+    active: dict[int, np.ndarray] = field(default_factory=dict)  # track id -> bool per element
+    ba_seconds: float = 0.0
+    ba_runs: int = 0
+
+
+@dataclass
+class SfmResult:
+    models: list[Model]
+    tracks: Tracks
+    unregistered: dict[int, str]  # image index -> reason
+
+
+class IncrementalMapper:
+    def __init__(self, data: SfmInput, options: SfmOptions, log: logging.Logger | None = None, progress=None):
+        self.data = data
+        self.opt = options
+        self.log = log or logging.getLogger("recon.sfm")
+        self.progress = progress
+        self.n_images = len(data.keypoints)
+        self.tracks = build_tracks([len(k) for k in data.keypoints],
+                                   {k: g.inliers for k, g in data.geometries.items()})
+        self.normalised_cache: dict[tuple[int, bytes], np.ndarray] = {}
+        free = set()
+        if not options.fix_intrinsics:
+            if options.refine_focal:
+                free |= FOCAL_PARAMS
+            if options.refine_extra:
+                free |= EXTRA_PARAMS
+        self.param_maps = [param_map(m, free) for m in data.camera_models]
+        self.fixed_maps = [param_map(m, set()) for m in data.camera_models]
+        self.failures: dict[int, str] = {}
+
+    # --- helpers --------------------------------------------------------------------------------
+    def _normalised(self, model: Model, image: int, kp_idx: np.ndarray) -> np.ndarray:
+        cam = self.data.image_camera[image]
+        return unproject(self.data.keypoints[image][kp_idx], model.unified[cam])
+
+    def _track_obs(self, model: Model, track: int) -> np.ndarray:
+        """Elements of a track whose image is registered in ``model``."""
+        el = self.tracks.elements[track]
+        return el[[i in model.R for i in el[:, 0]]]
+
+    def _triangulate(self, model: Model, track: int) -> bool:
+        """Multi-view DLT of a track's registered observations, with angle, depth and error checks."""
+        el = self.tracks.elements[track]
+        reg = np.array([i in model.R for i in el[:, 0]])
+        if reg.sum() < 2:
+            return False
+        use = np.nonzero(reg)[0]
+        for _ in range(2):
+            X = _dlt([model.R[el[k, 0]] for k in use], [model.t[el[k, 0]] for k in use],
+                     np.stack([self._normalised(model, el[k, 0], np.array([el[k, 1]]))[0] for k in use]))
+            if X is None:
+                return False
+            errors, depths = self._obs_errors(model, X, el[use])
+            good = (errors < self.opt.max_reproj_error) & (depths > 0)
+            if good.all():
+                break
+            use = use[good]
+            if len(use) < 2:
+                return False
+        if _max_angle_deg(X, [-(model.R[el[k, 0]].T @ model.t[el[k, 0]]) for k in use]) < self.opt.min_tri_angle_deg:
+            return False
+        active = np.zeros(len(el), bool)
+        errors, depths = self._obs_errors(model, X, el[reg])
+        active[np.nonzero(reg)[0]] = (errors < self.opt.max_reproj_error) & (depths > 0)
+        if active.sum() < 2:
+            return False
+        model.points[track] = X
+        model.active[track] = active
+        return True
+
+    def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray):
+        imgs = elements[:, 0]
+        R = np.stack([model.R[i] for i in imgs])
+        t = np.stack([model.t[i] for i in imgs])
+        Xc = np.einsum("nij,j->ni", R, X) + t
+        pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
+        obs = np.stack([self.data.keypoints[i][k] for i, k in elements])
+        return np.linalg.norm(pix - obs, axis=1), Xc[:, 2]
+
+    # --- initialisation -------------------------------------------------------------------------
+    def _initial_pair(self, excluded: set[int]):
+        """Best pair by inliers × triangulation angle among unexcluded images; returns (i, j, R, t)."""
+        candidates = sorted(
+            ((len(g.inliers), k) for k, g in self.data.geometries.items()
+             if g.config in (CALIBRATED, UNCALIBRATED, PLANAR) and k[0] not in excluded and k[1] not in excluded
+             and len(g.inliers) >= self.opt.init_min_inliers),
+            reverse=True,
+        )[: self.opt.init_max_candidates]
+        best, best_score = None, 0.0
+        for n_inl, (i, j) in candidates:
+            g = self.data.geometries[(i, j)]
+            model = Model(self.data.camera_unified.copy())
+            n1 = self._normalised(model, i, g.inliers[:, 0])
+            n2 = self._normalised(model, j, g.inliers[:, 1])
+            focal = model.unified[self.data.image_camera[[i, j]], :2].mean()
+            E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.USAC_MAGSAC, 0.9999,
+                                           self.opt.max_reproj_error / focal)
+            if E is None or E.shape != (3, 3):
+                continue
+            n_good, R, t, pose_mask = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask)
+            t = t.ravel()
+            Xs = _triangulate_two(n1, n2, R, t)
+            c2 = -R.T @ t
+            ok = pose_mask.ravel() > 0
+            angles = _ray_angles_deg(Xs[ok], np.zeros(3), c2)
+            if ok.sum() < self.opt.init_min_inliers or len(angles) == 0:
+                continue
+            angle = float(np.median(angles))
+            if angle < self.opt.init_min_tri_angle_deg:
+                continue
+            score = ok.sum() * min(1.0, angle / 10.0)
+            if score > best_score:
+                best, best_score = (i, j, R, t), score
+        return best
+
+    # --- registration ---------------------------------------------------------------------------
+    def _next_images(self, model: Model, excluded: set[int]) -> list[tuple[float, int, int]]:
+        """Unregistered images ranked by visible triangulated points × their spread over a 4×4 grid."""
+        ranked = []
+        for i in range(self.n_images):
+            if i in model.R or i in excluded:
+                continue
+            tr = self.tracks.of_keypoint[i]
+            vis = np.nonzero(tr >= 0)[0]
+            vis = vis[[int(tr[k]) in model.points for k in vis]]
+            if len(vis) == 0:
+                continue
+            cam = self.data.image_camera[i]
+            w, h = 2 * model.unified[cam, 2], 2 * model.unified[cam, 3]
+            xy = self.data.keypoints[i][vis]
+            cells = np.unique((np.clip(xy[:, 0] / w * 4, 0, 3).astype(int)) * 4 + np.clip(xy[:, 1] / h * 4, 0, 3).astype(int))
+            ranked.append((len(vis) * len(cells) / 16.0, len(vis), i))
+        return sorted(ranked, reverse=True)
+
+    def _register(self, model: Model, image: int) -> bool:
+        tr = self.tracks.of_keypoint[image]
+        kps = np.nonzero(tr >= 0)[0]
+        kps = kps[[int(tr[k]) in model.points for k in kps]]
+        if len(kps) < self.opt.abs_pose_min_inliers:
+            self.failures[image] = f"only {len(kps)} triangulated points visible (need {self.opt.abs_pose_min_inliers})"
+            return False
+        X = np.stack([model.points[int(tr[k])] for k in kps])
+        uv = self._normalised(model, image, kps)
+        focal = model.unified[self.data.image_camera[image], :2].mean()
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            X, uv, np.eye(3), None, iterationsCount=2000, reprojectionError=self.opt.max_reproj_error / focal,
+            confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
+        n_inl = 0 if inliers is None else len(inliers)
+        if not ok or n_inl < self.opt.abs_pose_min_inliers or n_inl < self.opt.abs_pose_min_inlier_ratio * len(kps):
+            self.failures[image] = f"pose from {len(kps)} 2D-3D matches has only {n_inl} inliers"
+            return False
+        inl = inliers.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], np.eye(3), None, rvec, tvec)
+        model.R[image] = cv2.Rodrigues(rvec)[0]
+        model.t[image] = tvec.ravel()
+        # attach the observations of already triangulated tracks
+        for k in kps:
+            track = int(tr[k])
+            el = self.tracks.elements[track]
+            pos = np.nonzero(el[:, 0] == image)[0][0]
+            err, depth = self._obs_errors(model, model.points[track], el[pos : pos + 1])
+            if err[0] < self.opt.max_reproj_error and depth[0] > 0:
+                model.active[track][pos] = True
+        self.failures.pop(image, None)
+        return True
+
+    def _triangulate_image(self, model: Model, image: int) -> int:
+        tr = self.tracks.of_keypoint[image]
+        new = 0
+        for track in np.unique(tr[tr >= 0]):
+            if int(track) not in model.points and self._triangulate(model, int(track)):
+                new += 1
+        return new
+
+    def _retriangulate(self, model: Model) -> int:
+        new = 0
+        for track in range(len(self.tracks.elements)):
+            if track not in model.points and self._triangulate(model, track):
+                new += 1
+        return new
+
+    # --- bundle adjustment ----------------------------------------------------------------------
+    def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
+                       fixed: set[int]) -> None:
+        images = sorted(model.R)
+        img_index = {img: k for k, img in enumerate(images)}
+        if variable is None:
+            point_ids = list(model.points)
+        else:
+            point_ids = [p for p in model.points
+                         if any(self.tracks.elements[p][a, 0] in variable for a in np.nonzero(model.active[p])[0])]
+        if not point_ids:
+            return
+        oi, op, xy = [], [], []
+        for n, p in enumerate(point_ids):
+            el = self.tracks.elements[p][model.active[p]]
+            oi.extend(img_index[i] for i in el[:, 0])
+            op.extend([n] * len(el))
+            xy.extend(self.data.keypoints[i][k] for i, k in el)
+        var = np.array([(variable is None or img in variable) and img not in fixed for img in images])
+        maps = self.param_maps if refine_intrinsics else self.fixed_maps
+        problem = BAProblem(
+            R=np.stack([model.R[i] for i in images]), t=np.stack([model.t[i] for i in images]),
+            points=np.stack([model.points[p] for p in point_ids]), unified=model.unified,
+            param_maps=maps, obs_image=np.array(oi), obs_point=np.array(op), obs_xy=np.array(xy),
+            image_camera=self.data.image_camera[images], variable_images=var,
+        )
+        report = solve(problem, BAOptions(loss_scale=self.opt.ba_loss_scale, max_iterations=self.opt.ba_max_iterations))
+        model.ba_seconds += report.seconds
+        model.ba_runs += 1
+        for k, img in enumerate(images):
+            model.R[img], model.t[img] = problem.R[k], problem.t[k]
+        for n, p in enumerate(point_ids):
+            model.points[p] = problem.points[n]
+        self._filter(model, point_ids)
+
+    def _filter(self, model: Model, point_ids) -> None:
+        """Drop observations over the reprojection threshold, and points that lost support or angle."""
+        for p in point_ids:
+            el = self.tracks.elements[p]
+            act = np.nonzero(model.active[p])[0]
+            err, depth = self._obs_errors(model, model.points[p], el[act])
+            model.active[p][act[(err >= self.opt.max_reproj_error) | (depth <= 0)]] = False
+            act = np.nonzero(model.active[p])[0]
+            centres = [-(model.R[el[a, 0]].T @ model.t[el[a, 0]]) for a in act]
+            if len(act) < 2 or _max_angle_deg(model.points[p], centres) < self.opt.min_tri_angle_deg:
+                del model.points[p], model.active[p]
+
+    # --- driver ---------------------------------------------------------------------------------
+    def run(self) -> SfmResult:
+        models = []
+        used: set[int] = set()
+        while len(models) < self.opt.max_models and self.n_images - len(used) >= 2:
+            model = self._reconstruct(used)
+            if model is None:
+                break
+            if len(model.R) >= self.opt.min_model_size:
+                models.append(model)
+            used |= set(model.R)
+        models.sort(key=lambda m: len(m.R), reverse=True)
+        registered = set().union(*[set(m.R) for m in models]) if models else set()
+        reasons = {}
+        for i in range(self.n_images):
+            if i not in registered:
+                has_pair = any(i in k and len(g.inliers) for k, g in self.data.geometries.items())
+                reasons[i] = self.failures.get(i) or ("no verified image pair" if not has_pair
+                                                      else "its matches connect to no reconstructed model")
+        return SfmResult(models, self.tracks, reasons)
+
+    def _reconstruct(self, used: set[int]) -> Model | None:
+        init = self._initial_pair(used)
+        if init is None:
+            return None
+        i, j, R, t = init
+        model = Model(self.data.camera_unified.copy())
+        model.R[i], model.t[i] = np.eye(3), np.zeros(3)
+        model.R[j], model.t[j] = R, t
+        fixed = {i}
+        self.log.info(f"[sfm] model {len(used) and 'next' or 'first'}: initial pair {i}, {j}")
+        tr_i = self.tracks.of_keypoint[i]
+        for track in np.unique(tr_i[tr_i >= 0]):
+            self._triangulate(model, int(track))
+        self._bundle_adjust(model, None, refine_intrinsics=False, fixed=fixed)
+        last_global = 2
+        excluded = set(used)
+        tries: dict[int, int] = {}
+        while True:
+            registered = False
+            for _, _, image in self._next_images(model, excluded)[: self.opt.max_register_trials]:
+                if tries.get(image, 0) >= self.opt.max_tries_per_image:
+                    continue
+                if self._register(model, image):
+                    registered = True
+                    break
+                tries[image] = tries.get(image, 0) + 1
+            if not registered:
+                break
+            if self.progress:
+                self.progress(len(model.R))
+            self._triangulate_image(model, image)
+            if len(model.R) >= self.opt.global_ba_growth * last_global:
+                self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
+                self._retriangulate(model)
+                last_global = len(model.R)
+            else:
+                self._bundle_adjust(model, self._local_window(model, image), refine_intrinsics=False, fixed=fixed)
+            tries.clear()  # the model grew: images that failed may register now
+        for _ in range(2):
+            self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
+            self._retriangulate(model)
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
+        return model
+
+    def _local_window(self, model: Model, image: int) -> set[int]:
+        """The new image and the registered images sharing most triangulated points with it."""
+        shared: dict[int, int] = {}
+        tr = self.tracks.of_keypoint[image]
+        for track in np.unique(tr[tr >= 0]):
+            if int(track) in model.points:
+                el = self.tracks.elements[int(track)][model.active[int(track)]]
+                for other in el[:, 0]:
+                    if other != image:
+                        shared[int(other)] = shared.get(int(other), 0) + 1
+        best = sorted(shared, key=shared.get, reverse=True)[: self.opt.local_ba_images - 1]
+        return {image, *best}
+
+
+def _dlt(Rs, ts, uv) -> np.ndarray | None:
+    A = []
+    for R, t, (u, v) in zip(Rs, ts, uv):
+        P = np.hstack([R, t[:, None]])
+        A.append(u * P[2] - P[0])
+        A.append(v * P[2] - P[1])
+    _, _, Vt = np.linalg.svd(np.array(A))
+    X = Vt[-1]
+    if abs(X[3]) < 1e-12:
+        return None
+    return X[:3] / X[3]
+
+
+def _triangulate_two(n1, n2, R, t) -> np.ndarray:
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([R, t.reshape(3, 1)])
+    X = cv2.triangulatePoints(P1, P2, n1.T.astype(float), n2.T.astype(float))
+    return (X[:3] / np.where(np.abs(X[3]) < 1e-12, 1e-12, X[3])).T
+
+
+def _ray_angles_deg(X: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:
+    r1, r2 = X - c1, X - c2
+    cos = (r1 * r2).sum(1) / np.maximum(np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1), 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def _max_angle_deg(X: np.ndarray, centres) -> float:
+    rays = np.stack([X - c for c in centres])
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+    cos = np.clip(rays @ rays.T, -1, 1)
+    return float(np.degrees(np.arccos(cos.min())))

@@ -1,0 +1,129 @@
+"""The sfm stage: database → incremental mapper → ``sparse/N`` COLMAP binary models (0 the largest)."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+
+from recon.camera.projection import from_unified, to_unified
+from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
+from recon.workspace import Workspace
+
+
+def clear(ws: Workspace) -> None:
+    ws.remove(ws.root / "sparse")
+
+
+def load_input(db) -> tuple[SfmInput, list, list]:
+    images = db.images()
+    cameras = db.cameras()
+    cam_ids = sorted(cameras)
+    cam_index = {cid: k for k, cid in enumerate(cam_ids)}
+    img_index = {im.image_id: k for k, im in enumerate(images)}
+    geoms = {}
+    for (a, b), g in db.two_view_geometries().items():
+        if len(g.inliers):
+            i, j = img_index[a], img_index[b]
+            geoms[(i, j)] = g  # a < b by database order; inliers index (a, b)
+    data = SfmInput(
+        keypoints=[db.read_keypoints(im.image_id)[:, :2].astype(np.float64) for im in images],
+        image_camera=np.array([cam_index[im.camera_id] for im in images]),
+        camera_models=[cameras[c].model_id for c in cam_ids],
+        camera_unified=np.stack([to_unified(cameras[c].model_id, cameras[c].params) for c in cam_ids]),
+        geometries=geoms,
+    )
+    return data, images, [cameras[c] for c in cam_ids]
+
+
+def point_errors(model: Model, result: SfmResult, data: SfmInput) -> dict[int, float]:
+    """Mean reprojection error (pixels) of each point over its active observations."""
+    from recon.camera.projection import project
+
+    out = {}
+    for p, X in model.points.items():
+        el = result.tracks.elements[p][model.active[p]]
+        R = np.stack([model.R[i] for i in el[:, 0]])
+        t = np.stack([model.t[i] for i in el[:, 0]])
+        pix = project(np.einsum("nij,j->ni", R, X) + t, model.unified[data.image_camera[el[:, 0]]])
+        obs = np.stack([data.keypoints[i][k] for i, k in el])
+        out[p] = float(np.linalg.norm(pix - obs, axis=1).mean())
+    return out
+
+
+def to_pycolmap(model: Model, result: SfmResult, data: SfmInput, images, cameras):
+    """A pycolmap.Reconstruction of one model (trivial rigs and frames, as COLMAP 4 writes them)."""
+    import pycolmap
+
+    from recon.camera import MODEL_NAMES
+
+    rec = pycolmap.Reconstruction()
+    used_cams = sorted({int(data.image_camera[i]) for i in model.R})
+    for c in used_cams:
+        cam = cameras[c]
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(
+            model=MODEL_NAMES[cam.model_id], width=cam.width, height=cam.height,
+            params=from_unified(cam.model_id, model.unified[c]), camera_id=cam.camera_id))
+    for i in sorted(model.R):
+        im = images[i]
+        image = pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id,
+                               points2D=pycolmap.Point2DList([pycolmap.Point2D(xy) for xy in data.keypoints[i]]))
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(model.R[i]), model.t[i])
+        rec.add_image_with_trivial_frame(image, pose)
+    errors = point_errors(model, result, data)
+    for p, X in model.points.items():
+        el = result.tracks.elements[p][model.active[p]]
+        track = pycolmap.Track([pycolmap.TrackElement(images[i].image_id, int(k)) for i, k in el])
+        pid = rec.add_point3D(X, track)
+        rec.point3D(pid).error = errors[p]
+    return rec, errors
+
+
+def run(ctx) -> dict:
+    ws, opts = ctx.workspace, ctx.options.sfm
+    with ws.database() as db:
+        data, images, cameras = load_input(db)
+    bar = ctx.progress(len(images), "sfm")
+    mapper = IncrementalMapper(data, opts, ctx.log, progress=lambda n: bar.update(1))
+    result = mapper.run()
+    bar.close()
+    sparse = ws.root / "sparse"
+    tmp = ws.root / ".sparse.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    stats = []
+    for n, model in enumerate(result.models):
+        rec, errors = to_pycolmap(model, result, data, images, cameras)
+        try:
+            rec.extract_colors_for_all_images(str(ws.images_dir))
+        except Exception as exc:  # colours are cosmetic; a failure must not lose the model
+            ctx.log.warning(f"[sfm] colours not extracted: {exc}")
+        out = tmp / str(n)
+        out.mkdir(parents=True)
+        rec.write_binary(str(out))
+        track_lengths = [int(model.active[p].sum()) for p in model.points]
+        stats.append({
+            "model": n,
+            "registered_images": len(model.R),
+            "points": len(model.points),
+            "mean_track_length": float(np.mean(track_lengths)) if track_lengths else 0.0,
+            "mean_reprojection_error": float(np.mean(list(errors.values()))) if errors else 0.0,
+            "ba_seconds": round(model.ba_seconds, 2),
+            "ba_runs": model.ba_runs,
+            "cameras": {cameras[c].camera_id: from_unified(cameras[c].model_id, model.unified[c]).tolist()
+                        for c in sorted({int(data.image_camera[i]) for i in model.R})},
+        })
+    shutil.rmtree(sparse, ignore_errors=True)
+    if tmp.exists():
+        tmp.rename(sparse)
+    unregistered = {images[i].name: reason for i, reason in result.unregistered.items()}
+    for name, reason in unregistered.items():
+        ctx.log.warning(f"[sfm] {name} not registered: {reason}")
+    return {
+        "models": len(result.models),
+        "registered": stats[0]["registered_images"] if stats else 0,
+        "images": len(images),
+        "points": stats[0]["points"] if stats else 0,
+        "mean_reprojection_error": round(stats[0]["mean_reprojection_error"], 4) if stats else None,
+        "model_statistics": stats,
+        "unregistered": unregistered,
+    }

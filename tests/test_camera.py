@@ -1,0 +1,49 @@
+"""Camera models: projection/unprojection round trips and analytic Jacobians, for every model."""
+
+import numpy as np
+import pytest
+
+from recon.camera import CAMERA_MODELS
+from recon.camera.projection import from_unified, project, to_unified, unproject
+
+PARAMS = {
+    "SIMPLE_PINHOLE": [800, 320, 240],
+    "PINHOLE": [800, 790, 320, 240],
+    "SIMPLE_RADIAL": [800, 320, 240, -0.08],
+    "RADIAL": [800, 320, 240, -0.08, 0.02],
+    "OPENCV": [800, 790, 320, 240, -0.08, 0.02, 0.001, -0.0015],
+}
+
+
+@pytest.mark.parametrize("model", list(CAMERA_MODELS))
+def test_projection_round_trip_and_matches_pycolmap(model):
+    import pycolmap
+
+    model_id = CAMERA_MODELS[model][0]
+    unified = to_unified(model_id, PARAMS[model])
+    np.testing.assert_allclose(from_unified(model_id, unified), PARAMS[model])
+    rng = np.random.default_rng(0)
+    X = np.c_[rng.uniform(-1, 1, (50, 2)), rng.uniform(2, 5, 50)]
+    pix = project(X, unified)
+    normalised = unproject(pix, unified)
+    np.testing.assert_allclose(normalised, X[:, :2] / X[:, 2:], atol=1e-9)
+    cam = pycolmap.Camera(model=model, width=640, height=480, params=PARAMS[model])
+    np.testing.assert_allclose(pix, cam.img_from_cam(X), atol=1e-9)
+
+
+@pytest.mark.parametrize("model", list(CAMERA_MODELS))
+def test_analytic_jacobians_match_finite_differences(model):
+    unified = to_unified(CAMERA_MODELS[model][0], PARAMS[model])
+    X = np.array([[0.3, -0.2, 3.0], [-0.5, 0.4, 2.0]])
+    _, J_X, J_P = project(X, unified, jacobians=True)
+    eps = 1e-6
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = eps
+        num = (project(X + d, unified) - project(X - d, unified)) / (2 * eps)
+        np.testing.assert_allclose(J_X[:, :, k], num, rtol=1e-5, atol=1e-6)
+    for k in range(8):
+        d = np.zeros(8)
+        d[k] = eps
+        num = (project(X, unified + d) - project(X, unified - d)) / (2 * eps)
+        np.testing.assert_allclose(J_P[:, :, k], num, rtol=1e-5, atol=1e-5)
