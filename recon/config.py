@@ -102,6 +102,7 @@ class SfmOptions:
     ba_max_iterations: int = 30
     refine_focal: bool = True
     refine_extra: bool = True  # distortion parameters
+    refine_principal_point: bool = True  # in the final bundle adjustment only
     fix_intrinsics: bool = False
     min_model_size: int = 3
     max_models: int = 10

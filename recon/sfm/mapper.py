@@ -68,6 +68,9 @@ class IncrementalMapper:
             if options.refine_extra:
                 free |= EXTRA_PARAMS
         self.param_maps = [param_map(m, free) for m in data.camera_models]
+        # the principal point is refined, if asked, only in the final bundle adjustment
+        self.final_maps = [param_map(m, free | ({"cx", "cy"} if options.refine_principal_point and free else set()))
+                           for m in data.camera_models]
         self.fixed_maps = [param_map(m, set()) for m in data.camera_models]
         self.failures: dict[int, str] = {}
 
@@ -224,7 +227,7 @@ class IncrementalMapper:
 
     # --- bundle adjustment ----------------------------------------------------------------------
     def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
-                       fixed: set[int]) -> None:
+                       fixed: set[int], final: bool = False) -> None:
         images = sorted(model.R)
         img_index = {img: k for k, img in enumerate(images)}
         if variable is None:
@@ -241,7 +244,7 @@ class IncrementalMapper:
             op.extend([n] * len(el))
             xy.extend(self.data.keypoints[i][k] for i, k in el)
         var = np.array([(variable is None or img in variable) and img not in fixed for img in images])
-        maps = self.param_maps if refine_intrinsics else self.fixed_maps
+        maps = self.final_maps if final else self.param_maps if refine_intrinsics else self.fixed_maps
         problem = BAProblem(
             R=np.stack([model.R[i] for i in images]), t=np.stack([model.t[i] for i in images]),
             points=np.stack([model.points[p] for p in point_ids]), unified=model.unified,
@@ -331,7 +334,7 @@ class IncrementalMapper:
         for _ in range(2):
             self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
             self._retriangulate(model)
-        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, final=True)
         return model
 
     def _local_window(self, model: Model, image: int) -> set[int]:
