@@ -31,6 +31,8 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL (default), RADIAL or OPENCV")
     p.add_argument("--camera-params", metavar="P1,P2,...",
                    help="known intrinsics in COLMAP's order for the camera model (trusted)")
+    p.add_argument("--fix-intrinsics", action="store_true",
+                   help="keep the intrinsics fixed in bundle adjustment (with --camera-params)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or stage messages on the terminal")
 
 
@@ -55,6 +57,18 @@ def build_parser() -> argparse.ArgumentParser:
                           "Show each stage's status, wall time, peak memory and counts.")
     info.add_argument("workspace", type=Path, help="a run directory made by `recon run`")
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    ev = sub.add_parser("eval", help="evaluate results against ground truth")
+    ev_sub = ev.add_subparsers(dest="what", metavar="WHAT", required=True)
+    poses = ev_sub.add_parser(
+        "poses", help="camera poses against ground-truth cameras",
+        description="Rotation errors after a chordal-mean rotation alignment, position errors after a Sim(3) "
+                    "alignment of camera centres (relative to the GT extent), and relative-pose AUC at 1/5/10 "
+                    "degrees over all ground-truth pairs (unregistered images count as failures).")
+    poses.add_argument("model", type=Path, help="a COLMAP model folder, or a workspace (its sparse/0)")
+    poses.add_argument("--gt", type=Path, required=True,
+                       help="Middlebury *_par.txt, a folder of Strecha .camera files, or a COLMAP model")
+    poses.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
 
@@ -72,6 +86,8 @@ def _options_from_args(args):
         set_option(options, "ingest.camera_model", args.camera_model.upper())
     if args.camera_params:
         set_option(options, "ingest.camera_params", args.camera_params)
+    if args.fix_intrinsics:
+        options.sfm.fix_intrinsics = True
     if options.ingest.camera_params:
         from recon.camera import parse_params
 
@@ -124,6 +140,26 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _cmd_eval_poses(args) -> int:
+    from recon.eval.poses import evaluate_poses, read_colmap_poses, read_gt_poses
+
+    model = args.model / "sparse" / "0" if (args.model / "workspace.json").exists() else args.model
+    if not model.is_dir():
+        raise ReconError(f"{model}: no COLMAP model here")
+    result = evaluate_poses(read_colmap_poses(model), read_gt_poses(args.gt))
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"registered {result['n_registered']}/{result['n_gt']}")
+    print(f"AUC@1/5/10: {result['auc1']:.1f} / {result['auc5']:.1f} / {result['auc10']:.1f}")
+    print(f"rotation error: median {result['rot_err_deg_median']:.3f} deg, max {result['rot_err_deg_max']:.3f} deg")
+    print(f"position error (relative to GT extent): median {result['pos_err_rel_median']:.4f}, "
+          f"max {result['pos_err_rel_max']:.4f}")
+    if result["unregistered"]:
+        print("unregistered: " + ", ".join(result["unregistered"]))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # exits with 2 on usage errors
@@ -134,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_run(args, "sfm")
         if args.command == "info":
             return _cmd_info(args)
+        if args.command == "eval" and args.what == "poses":
+            return _cmd_eval_poses(args)
     except ReconError as exc:
         print(f"recon: error: {exc}", file=sys.stderr)
         return 1

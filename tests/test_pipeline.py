@@ -45,10 +45,10 @@ def test_rerun_skips_finished_stages(tmp_path):
     first = summary(tmp_path / "ws")
     run_recon(imgs, tmp_path / "ws", workers=1, until=None)
     second = summary(tmp_path / "ws")
-    for stage in ("ingest", "features", "pairs", "matches", "geometry"):
+    for stage in ("ingest", "features", "pairs", "matches", "geometry", "sfm"):
         assert first[stage]["status"] == "done"
         assert second[stage]["status"] == "cached"
-    assert second["sfm"]["status"] == "not_available"
+    assert second["dense"]["status"] == "not_available"
 
 
 def test_option_change_reruns_that_stage_and_after(tmp_path):
@@ -162,7 +162,8 @@ def test_info_lists_every_stage(tmp_path):
     info = _recon("info", str(tmp_path / "ws"), "--json")
     rows = {r["stage"]: r for r in json.loads(info.stdout)}
     assert rows["geometry"]["status"] == "done" and rows["features"]["counts"]["images"] == 5
-    assert rows["sfm"]["status"] == "not_available" and rows["report"]["status"] == "not_available"
+    assert rows["sfm"]["status"] == "done" and (tmp_path / "ws" / "sparse" / "0").is_dir()
+    assert rows["dense"]["status"] == "not_available" and rows["report"]["status"] == "not_available"
     assert (tmp_path / "ws" / "log.txt").read_text().count("[features]") >= 1
 
 

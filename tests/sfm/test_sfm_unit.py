@@ -1,0 +1,147 @@
+"""SfM solvers on synthetic data with known answers: tracks, triangulation, registration, BA, pose metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from recon.camera.projection import param_map, project, to_unified
+from recon.config import SfmOptions
+from recon.eval.poses import evaluate_poses, pose_auc, umeyama
+from recon.io.database import TwoViewGeometry
+from recon.sfm.ba import BAProblem, solve
+from recon.sfm.mapper import IncrementalMapper, SfmInput, _dlt
+from recon.sfm.tracks import build_tracks
+
+
+def ring_scene(n_img=10, n_pt=1500, seed=0, focal=800.0, k=-0.05):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, (n_pt, 3))
+    R, t = [], []
+    for i in range(n_img):
+        a = 2 * np.pi * i / n_img / 2  # half a ring: 18° steps
+        c = np.array([4 * np.sin(a), 1.0, -4 * np.cos(a)])
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0, 1, 0], z)
+        x /= np.linalg.norm(x)
+        Ri = np.stack([x, np.cross(z, x), z])
+        R.append(Ri)
+        t.append(-Ri @ c)
+    unified = to_unified(2, [focal, 320, 240, k])
+    return X, np.array(R), np.array(t), unified
+
+
+def observe(X, R, t, unified, noise=0.5, seed=1, keep=0.8):
+    rng = np.random.default_rng(seed)
+    oi, op, xy = [], [], []
+    for i in range(len(R)):
+        pix = project(X @ R[i].T + t[i], unified)
+        vis = (pix[:, 0] > 0) & (pix[:, 0] < 640) & (pix[:, 1] > 0) & (pix[:, 1] < 480) & (rng.random(len(X)) < keep)
+        oi += [i] * int(vis.sum())
+        op += list(np.nonzero(vis)[0])
+        xy.append(pix[vis] + rng.normal(0, noise, (int(vis.sum()), 2)))
+    return np.array(oi), np.array(op), np.concatenate(xy)
+
+
+def test_dlt_triangulation_is_exact_without_noise():
+    X, R, t, _ = ring_scene(4, 1)
+    uv = [((R[i] @ X[0] + t[i]) / (R[i] @ X[0] + t[i])[2])[:2] for i in range(4)]
+    np.testing.assert_allclose(_dlt(list(R), list(t), np.array(uv)), X[0], atol=1e-9)
+
+
+def test_tracks_join_matches_and_drop_inconsistent_ones():
+    pairs = {(0, 1): np.array([[0, 0], [1, 1]]), (1, 2): np.array([[0, 5], [1, 6]]), (0, 2): np.array([[1, 7]])}
+    tracks = build_tracks([3, 3, 8], pairs)
+    # keypoint 1 of image 0 reaches keypoints 6 and 7 of image 2: inconsistent, dropped
+    assert len(tracks.elements) == 1
+    assert sorted(map(tuple, tracks.elements[0])) == [(0, 0), (1, 0), (2, 5)]
+    assert tracks.of_keypoint[0][1] == -1
+
+
+def test_bundle_adjustment_converges_with_noise_and_outliers():
+    X, R, t, unified = ring_scene()
+    oi, op, xy = observe(X, R, t, unified)
+    rng = np.random.default_rng(2)
+    outliers = rng.random(len(oi)) < 0.05
+    xy[outliers] += rng.uniform(-40, 40, (outliers.sum(), 2))
+    Rp = np.array([Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() @ r for r in R])
+    tp = t + rng.normal(0, 0.05, t.shape)
+    Rp[0], tp[0] = R[0], t[0]
+    up = unified.copy()
+    up[:2] *= 1.05
+    var = np.ones(len(R), bool)
+    var[0] = False
+    problem = BAProblem(Rp, tp, X + rng.normal(0, 0.05, X.shape), up[None].copy(), [param_map(2, {"f", "k"})],
+                        oi, op, xy, np.zeros(len(R), int), var)
+    report = solve(problem)
+    assert report.final_cost < 0.2 * report.initial_cost
+    assert abs(problem.unified[0, 0] - 800) < 2 and abs(problem.unified[0, 4] + 0.05) < 0.005
+    errors = np.linalg.norm(project(np.einsum("nij,nj->ni", problem.R[oi], problem.points[op]) + problem.t[oi],
+                                    problem.unified[0]) - xy, axis=1)
+    assert np.median(errors[~outliers]) < 0.7
+    # the gauge: image 0 fixed; the rest agree with the truth up to the scale BA cannot see
+    s, Rs, ts = umeyama(np.stack([-r.T @ tt for r, tt in zip(problem.R, problem.t)]),
+                        np.stack([-r.T @ tt for r, tt in zip(R, t)]))
+    rot_err = [np.degrees(np.linalg.norm(Rotation.from_matrix(a.T @ b).as_rotvec())) for a, b in zip(problem.R, R)]
+    assert max(rot_err) < 0.1
+
+
+def _synthetic_input(seed=0):
+    X, R, t, unified = ring_scene(seed=seed)
+    oi, op, xy = observe(X, R, t, unified, noise=0.3, keep=0.9)
+    keypoints, index = [], {}
+    for i in range(len(R)):
+        m = oi == i
+        keypoints.append(xy[m])
+        index[i] = {p: k for k, p in enumerate(op[m])}
+    geoms = {}
+    for i in range(len(R)):
+        for j in range(i + 1, min(len(R), i + 4)):
+            common = sorted(set(index[i]) & set(index[j]))
+            geoms[(i, j)] = TwoViewGeometry(3, np.array([[index[i][p], index[j][p]] for p in common], np.uint32))
+    prior = unified.copy()
+    prior[:2] = 1.2 * 640  # the usual untrusted prior
+    prior[4] = 0.0
+    return SfmInput(keypoints, np.zeros(len(R), int), [2], prior[None], geoms), R, t
+
+
+def test_incremental_mapper_recovers_a_synthetic_scene():
+    data, R, t = _synthetic_input()
+    result = IncrementalMapper(data, SfmOptions()).run()
+    assert len(result.models) == 1 and len(result.models[0].R) == len(R) and not result.unregistered
+    model = result.models[0]
+    metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R},
+                             {i: (R[i], t[i]) for i in range(len(R))})
+    assert metrics["rot_err_deg_median"] < 0.1 and metrics["auc5"] > 90
+    assert abs(model.unified[0, 0] - 800) / 800 < 0.01
+
+
+def test_disconnected_images_give_two_models():
+    data, R, t = _synthetic_input()
+    # cut the graph between images 4 and 5
+    data.geometries = {k: g for k, g in data.geometries.items() if (k[0] <= 4) == (k[1] <= 4)}
+    result = IncrementalMapper(data, SfmOptions()).run()
+    assert sorted(len(m.R) for m in result.models) == [5, 5]
+
+
+def test_pose_metrics():
+    assert pose_auc(np.zeros(10)) == pytest.approx([100, 100, 100])
+    assert pose_auc(np.full(10, np.inf)) == pytest.approx([0, 0, 0])
+    # the benchmarks' trapezoid from (0, 0) to the first error: (0.5 · 2.5 · 0.1 + 2.5 · 1) / 5
+    assert pose_auc(np.array([2.5] * 10), (5,))[0] == pytest.approx(52.5)
+    _, R, t, _ = ring_scene(6, 1)
+    gt = {str(i): (R[i], t[i]) for i in range(6)}
+    # the same cameras in another similarity frame score perfectly
+    Q = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix()
+    s, shift = 2.5, np.array([1.0, -2, 3])
+    est = {}
+    for n, (Ri, ti) in gt.items():
+        c = -Ri.T @ ti
+        Re = Ri @ Q.T
+        est[n] = (Re, -Re @ (s * Q @ c + shift))
+    m = evaluate_poses(est, gt)
+    assert m["rot_err_deg_max"] < 1e-4 and m["pos_err_rel_max"] < 1e-6 and m["auc1"] > 99.9  # arccos precision
+    del est["3"]
+    m = evaluate_poses(est, gt)
+    assert m["n_registered"] == 5 and m["unregistered"] == ["3"] and m["auc10"] < 70
