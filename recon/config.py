@@ -92,6 +92,7 @@ class SfmOptions:
     init_min_inliers: int = 50
     init_min_tri_angle_deg: float = 4.0
     init_max_candidates: int = 30
+    abs_pose_max_error: float = 12.0  # PnP RANSAC threshold (pixels), as COLMAP's
     abs_pose_min_inliers: int = 30
     abs_pose_min_inlier_ratio: float = 0.25
     max_register_trials: int = 5  # next-best candidates tried per step

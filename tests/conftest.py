@@ -51,14 +51,14 @@ def run_recon(images: Path, workspace: Path, until: str = "geometry", overrides=
 
 
 @pytest.fixture(scope="session")
-def geometry_runs(tmp_path_factory):
-    """Pipeline runs up to geometry, one per (dataset, variant), computed once per session."""
+def pipeline_runs(tmp_path_factory):
+    """Pipeline runs up to sfm, one per (dataset, variant), computed once per session."""
     cache = {}
 
-    def get(images: Path, key: str, **kwargs):
+    def get(images: Path, key: str, overrides=(), **kwargs):
         if key not in cache:
             ws_dir = tmp_path_factory.mktemp(key)
-            cache[key] = run_recon(images, ws_dir / "ws", **kwargs)
+            cache[key] = run_recon(images, ws_dir / "ws", until="sfm", overrides=overrides, **kwargs)
         return cache[key]
 
     yield get

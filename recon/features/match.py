@@ -25,31 +25,30 @@ def unit_descriptors(desc: np.ndarray) -> np.ndarray:
 
 
 class BestMatches:
-    """Row-wise best and second-best and column-wise best of a similarity matrix fed in blocks of rows."""
+    """Row-wise best and second-best and column-wise best similarity of a matrix fed in blocks of rows.
+
+    A row's best match is mutual when it is also the best of its column (compared by value: a column
+    arg-max is several times slower than the matrix product itself)."""
 
     def __init__(self, n: int, m: int):
         self.best_j = np.zeros(n, np.int64)
         self.best_s = np.full(n, -1.0, np.float32)
         self.second_s = np.full(n, -1.0, np.float32)
         self.col_best_s = np.full(m, -np.inf, np.float32)
-        self.col_best_i = np.zeros(m, np.int64)
 
     def add(self, start: int, s: np.ndarray) -> None:
         """Rows ``start : start + len(s)`` of the similarity matrix (overwritten)."""
         rows = np.arange(len(s))
         j = s.argmax(axis=1)
         top = s[rows, j]
-        col_i = s.argmax(axis=0)
-        col_s = s[col_i, np.arange(s.shape[1])]
+        np.maximum(self.col_best_s, s.max(axis=0), out=self.col_best_s)
         s[rows, j] = -np.inf  # the second best is the best of the rest
         block = slice(start, start + len(s))
         self.best_j[block], self.best_s[block], self.second_s[block] = j, top, s.max(axis=1)
-        better = col_s > self.col_best_s
-        self.col_best_s[better] = col_s[better]
-        self.col_best_i[better] = col_i[better] + start
 
     def matches(self, opts: MatchOptions) -> np.ndarray:
-        return match_filter(self.best_j, self.best_s, self.second_s, self.col_best_i, opts)
+        mutual = self.best_s >= self.col_best_s[self.best_j]
+        return match_filter(self.best_j, self.best_s, self.second_s, mutual, opts)
 
 
 def match_brute(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
@@ -71,20 +70,22 @@ def match_flann(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarra
     # L2 distance of unit vectors -> cosine similarity
     best_s = np.array([1 - f[0].distance ** 2 / 2 for f in fwd], np.float32)
     second_s = np.array([1 - f[1].distance ** 2 / 2 if len(f) > 1 else -1 for f in fwd], np.float32)
-    col_best_i = np.zeros(len(d2), np.int64)
+    col_best_i = np.full(len(d2), -1, np.int64)
     if opts.cross_check:
         for b in matcher.knnMatch(d2, d1, k=1):
             if b:
                 col_best_i[b[0].queryIdx] = b[0].trainIdx
-    return match_filter(best_j, best_s, second_s, col_best_i, opts)
+    mutual = col_best_i[best_j] == np.arange(len(best_j))
+    return match_filter(best_j, best_s, second_s, mutual, opts)
 
 
-def match_filter(best_j, best_s, second_s, col_best_i, opts: MatchOptions) -> np.ndarray:
+def match_filter(best_j, best_s, second_s, mutual, opts: MatchOptions) -> np.ndarray:
+    """Matches (row, best_j) passing the distance, ratio and (with cross_check) mutuality tests."""
     angle1 = np.arccos(np.clip(best_s, -1, 1))
     angle2 = np.arccos(np.clip(second_s, -1, 1))
     keep = (angle1 <= opts.max_distance) & (angle1 < opts.ratio * angle2)
     if opts.cross_check:
-        keep &= col_best_i[best_j] == np.arange(len(best_j))
+        keep &= mutual
     i = np.nonzero(keep)[0]
     return np.stack([i, best_j[i]], axis=1).astype(np.uint32)
 

@@ -156,7 +156,7 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
             Ud = U + lam * np.diag(np.maximum(np.diag(U), 1e-9))
             Vd = V + lam * np.maximum(np.einsum("nii->ni", V), 1e-9)[:, :, None] * np.eye(3)
             Vinv = np.linalg.inv(Vd)
-            Vinv_sp = sp.block_diag(list(Vinv), format="csr") if n_p else sp.csr_matrix((0, 0))
+            Vinv_sp = sp.bsr_matrix((Vinv, np.arange(n_p), np.arange(n_p + 1)), shape=(3 * n_p, 3 * n_p)).tocsr()
             WV = Wcp @ Vinv_sp
             S = Ud - (WV @ Wcp.T).toarray()
             rhs = -(g_c - WV @ g_p.ravel())
@@ -203,3 +203,49 @@ def _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col) -> None:
         p.unified[c] += p.param_maps[c] @ dc[intr_col[c] : intr_col[c] + intr_k[c]]
     var = pt_col >= 0
     p.points[var] += dp[pt_col[var]]
+
+
+def problem_from_reconstruction(rec, free_params: set[str]) -> tuple[BAProblem, list, list]:
+    """A BAProblem of every registered image and point of a ``pycolmap.Reconstruction`` (first image
+    fixed), with ``free_params`` (COLMAP parameter names) refined; also the image and point ids in order."""
+    from recon.camera.projection import param_map, to_unified
+
+    image_ids = sorted(i for i, im in rec.images.items() if im.has_pose)
+    camera_ids = sorted(rec.cameras)
+    cam_index = {c: k for k, c in enumerate(camera_ids)}
+    img_index = {i: k for k, i in enumerate(image_ids)}
+    point_ids = sorted(rec.points3D)
+    oi, op, xy = [], [], []
+    for n, pid in enumerate(point_ids):
+        for el in rec.points3D[pid].track.elements:
+            oi.append(img_index[el.image_id])
+            op.append(n)
+            xy.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
+    poses = [rec.images[i].cam_from_world() for i in image_ids]
+    var = np.ones(len(image_ids), bool)
+    var[0] = False
+    model_ids = [int(rec.cameras[c].model.value) for c in camera_ids]
+    problem = BAProblem(
+        R=np.stack([p.rotation.matrix() for p in poses]), t=np.stack([np.asarray(p.translation) for p in poses]),
+        points=np.stack([rec.points3D[p].xyz for p in point_ids]),
+        unified=np.stack([to_unified(m, rec.cameras[c].params) for m, c in zip(model_ids, camera_ids)]),
+        param_maps=[param_map(m, free_params) for m in model_ids],
+        obs_image=np.array(oi), obs_point=np.array(op), obs_xy=np.array(xy),
+        image_camera=np.array([cam_index[rec.images[i].camera_id] for i in image_ids]), variable_images=var,
+    )
+    return problem, image_ids, point_ids
+
+
+def update_reconstruction(rec, problem: BAProblem, image_ids: list, point_ids: list) -> None:
+    """Write a problem's poses, points and intrinsics back into the reconstruction."""
+    import pycolmap
+
+    from recon.camera.projection import from_unified
+
+    for k, i in enumerate(image_ids):
+        rec.frames[rec.images[i].frame_id].rig_from_world = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(problem.R[k]), problem.t[k])
+    for n, pid in enumerate(point_ids):
+        rec.points3D[pid].xyz = problem.points[n]
+    for k, c in enumerate(sorted(rec.cameras)):
+        rec.cameras[c].params = from_unified(int(rec.cameras[c].model.value), problem.unified[k])

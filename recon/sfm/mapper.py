@@ -132,7 +132,7 @@ class IncrementalMapper:
              and len(g.inliers) >= self.opt.init_min_inliers),
             reverse=True,
         )[: self.opt.init_max_candidates]
-        best, best_score = None, 0.0
+        evaluated = []  # (median triangulation angle, points in front, pair and pose)
         for n_inl, (i, j) in candidates:
             g = self.data.geometries[(i, j)]
             model = Model(self.data.camera_unified.copy())
@@ -143,21 +143,19 @@ class IncrementalMapper:
                                            self.opt.max_reproj_error / focal)
             if E is None or E.shape != (3, 3):
                 continue
-            n_good, R, t, pose_mask = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask)
+            _, R, t, pose_mask = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask)
             t = t.ravel()
-            Xs = _triangulate_two(n1, n2, R, t)
-            c2 = -R.T @ t
             ok = pose_mask.ravel() > 0
-            angles = _ray_angles_deg(Xs[ok], np.zeros(3), c2)
-            if ok.sum() < self.opt.init_min_inliers or len(angles) == 0:
+            if ok.sum() < self.opt.init_min_inliers:
                 continue
-            angle = float(np.median(angles))
-            if angle < self.opt.init_min_tri_angle_deg:
-                continue
-            score = ok.sum() * min(1.0, angle / 10.0)
-            if score > best_score:
-                best, best_score = (i, j, R, t), score
-        return best
+            angles = _ray_angles_deg(_triangulate_two(n1[ok], n2[ok], R, t), np.zeros(3), -R.T @ t)
+            evaluated.append((float(np.median(angles)), int(ok.sum()), (i, j, R, t)))
+        # forward motion (a street) gives small angles everywhere: relax the angle before giving up
+        for min_angle in (self.opt.init_min_tri_angle_deg, self.opt.init_min_tri_angle_deg / 2, 1.0):
+            scored = [(n * min(1.0, angle / 10.0), pair) for angle, n, pair in evaluated if angle >= min_angle]
+            if scored:
+                return max(scored, key=lambda x: x[0])[1]
+        return None
 
     # --- registration ---------------------------------------------------------------------------
     def _next_images(self, model: Model, excluded: set[int]) -> list[tuple[float, int, int]]:
@@ -189,7 +187,7 @@ class IncrementalMapper:
         uv = self._normalised(model, image, kps)
         focal = model.unified[self.data.image_camera[image], :2].mean()
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-            X, uv, np.eye(3), None, iterationsCount=2000, reprojectionError=self.opt.max_reproj_error / focal,
+            X, uv, np.eye(3), None, iterationsCount=2000, reprojectionError=self.opt.abs_pose_max_error / focal,
             confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
         n_inl = 0 if inliers is None else len(inliers)
         if not ok or n_inl < self.opt.abs_pose_min_inliers or n_inl < self.opt.abs_pose_min_inlier_ratio * len(kps):
@@ -279,6 +277,9 @@ class IncrementalMapper:
         while len(models) < self.opt.max_models and self.n_images - len(used) >= 2:
             model = self._reconstruct(used)
             if model is None:
+                for i in set(range(self.n_images)) - used:
+                    self.failures.setdefault(i, "no initial image pair among the remaining images (too few inliers "
+                                                f"≥ {self.opt.init_min_inliers} or triangulation angles < 1°)")
                 break
             if len(model.R) >= self.opt.min_model_size:
                 models.append(model)

@@ -30,9 +30,9 @@ def _largest_colmap_model(ws, images, tmp_path):
 
 @pytest.mark.parametrize("name, count", [("temple_sparse_ring", 16), ("fountain_p11_small", 11),
                                          ("sceaux_castle", 11)])
-def test_colmap_mapper_on_our_database_registers_every_image(data_dir, geometry_runs, tmp_path, name, count):
+def test_colmap_mapper_on_our_database_registers_every_image(data_dir, pipeline_runs, tmp_path, name, count):
     images = _images(data_dir, name)
-    ws = geometry_runs(images, name)
+    ws = pipeline_runs(images, name)
     model = _largest_colmap_model(ws, images, tmp_path)
     assert model.num_reg_images() == count
     with ws.database() as db:
@@ -72,12 +72,12 @@ def _pair_errors(ws, gt):
 
 
 @pytest.mark.parametrize("name, intrinsics", [("temple_sparse_ring", TEMPLE_K), ("fountain_p11_small", None)])
-def test_verified_geometry_matches_ground_truth(data_dir, geometry_runs, name, intrinsics):
+def test_verified_geometry_matches_ground_truth(data_dir, pipeline_runs, name, intrinsics):
     images = _images(data_dir, name)
     if intrinsics:  # temple's ring makes the focal unobservable from two views: give the known one
-        ws = geometry_runs(images, name + "_known_K", camera_model="PINHOLE", camera_params=intrinsics)
+        ws = pipeline_runs(images, name + "_known_K", camera_model="PINHOLE", camera_params=intrinsics)
     else:  # fountain: the focal is self-calibrated from the fundamental matrices
-        ws = geometry_runs(images, name)
+        ws = pipeline_runs(images, name)
         with ws.database() as db:
             (cam,) = db.cameras().values()
         assert cam.prior_focal_length and abs(cam.params[0] - 689.87) / 689.87 < 0.01
