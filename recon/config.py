@@ -100,7 +100,8 @@ class SfmOptions:
     local_ba_images: int = 6
     global_ba_growth: float = 1.2  # global BA when the model grew by this factor
     ba_loss_scale: float = 1.0
-    ba_max_iterations: int = 30
+    ba_max_iterations: int = 50  # global bundle adjustment
+    local_ba_max_iterations: int = 10
     refine_focal: bool = True
     refine_extra: bool = True  # distortion parameters
     refine_principal_point: bool = True  # in the final bundle adjustment only

@@ -14,7 +14,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse.linalg import LinearOperator, cg
 from scipy.spatial.transform import Rotation
@@ -43,7 +42,7 @@ class BAProblem:
 class BAOptions:
     loss_scale: float = 1.0  # pixels
     max_iterations: int = 50
-    function_tolerance: float = 1e-6
+    function_tolerance: float = 1e-5
     dense_limit: int = 4000
 
 
@@ -83,6 +82,54 @@ def _skew_batch(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _sum_blocks(index: np.ndarray, blocks: np.ndarray, n: int) -> np.ndarray:
+    """Σ of ``blocks[k]`` (any trailing shape) into slot ``index[k]`` of an (n, ...) array (bincount,
+    far faster than np.add.at)."""
+    size = int(np.prod(blocks.shape[1:]))
+    flat = (index[:, None] * size + np.arange(size)).ravel()
+    return np.bincount(flat, weights=blocks.reshape(-1), minlength=n * size).reshape((n, *blocks.shape[1:]))
+
+
+def _block_index(rows: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray:
+    """Flat indices into an (n, n) matrix of blocks placed at rows[k] × cols[k] (each (d,) indices)."""
+    return (rows[:, :, None] * n + cols[:, None, :]).ravel()
+
+
+def _sum_matrix(flat_index: np.ndarray, blocks: np.ndarray, n: int) -> np.ndarray:
+    """Dense (n, n) Σ of ``blocks`` at the positions of ``_block_index``."""
+    return np.bincount(flat_index, weights=blocks.ravel(), minlength=n * n).reshape(n, n)
+
+
+def _observation_columns(p: BAProblem, pose_col, intr_col, intr_k, n_c: int) -> np.ndarray:
+    """Per observation, the camera-side columns it touches: 6 pose then k intrinsics, padded with n_c."""
+    k_max = int(intr_k.max()) if len(intr_k) else 0
+    oi = p.obs_image
+    oc = p.image_camera[oi]
+    cols = np.full((len(oi), 6 + k_max), n_c, np.int64)
+    var = pose_col[oi] >= 0
+    cols[var, :6] = pose_col[oi[var]][:, None] + np.arange(6)
+    for c in np.nonzero(intr_k)[0]:
+        m = oc == c
+        cols[m, 6 : 6 + intr_k[c]] = intr_col[c] + np.arange(intr_k[c])
+    return cols
+
+
+def _point_pairs(obs_point_col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All ordered pairs (a, b) of observations of the same variable point."""
+    valid = np.nonzero(obs_point_col >= 0)[0]
+    order = valid[np.argsort(obs_point_col[valid], kind="stable")]
+    keys = obs_point_col[order]
+    starts = np.r_[0, np.nonzero(np.diff(keys))[0] + 1]
+    lengths = np.diff(np.r_[starts, len(order)])
+    # for each observation in a group of length L, pair it with every member of the group
+    rep = np.repeat(lengths, lengths)
+    a = np.repeat(order, rep)
+    group_start = np.repeat(np.repeat(starts, lengths), rep)
+    offset = np.arange(len(a)) - np.repeat(np.cumsum(rep) - rep, rep)
+    b = order[group_start + offset]
+    return a, b
+
+
 def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     """Run LM until the relative cost decrease is below ``function_tolerance``."""
     options = options or BAOptions()
@@ -106,60 +153,50 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
 
     oi, op = p.obs_image, p.obs_point
     oc = p.image_camera[oi]
+    cols = _observation_columns(p, pose_col, intr_col, intr_k, n_c)
+    d = cols.shape[1]
+    opc = pt_col[op]
+    pair_a, pair_b = _point_pairs(opc)
+    k_max = d - 6
+    maps = np.zeros((n_cam, 8, k_max))
+    for c in range(n_cam):
+        maps[c, :, : intr_k[c]] = p.param_maps[c]
     residual = _residuals(p)
     cost = _cost((residual**2).sum(1), s2)
     report = BAReport(cost, cost, 0, 0.0, [cost])
-    lam = 1e-4
+    lam, nu = 1e-4, 2.0
+    has_pt = opc >= 0
+    u_index = _block_index(cols, cols, n_c + 1)
+    s_index = _block_index(cols[pair_a], cols[pair_b], n_c + 1)
     for iteration in range(options.max_iterations):
         R_o = p.R[oi]
         Xc = np.einsum("nij,nj->ni", R_o, p.points[op]) + p.t[oi]
         pix, J_X, J_U = project(Xc, p.unified[oc], jacobians=True)
         r = pix - p.obs_xy
         w = 1.0 / (1.0 + (r**2).sum(1) / s2)  # IRLS weights of the Cauchy loss
-        J_pose = np.concatenate([J_X @ -_skew_batch(Xc), J_X], axis=2)  # (N, 2, 6)
+        # camera-side Jacobian per observation: (N, 2, d) = [pose 6 | free intrinsics k_max]
+        Jc = np.concatenate([J_X @ -_skew_batch(Xc), J_X, J_U @ maps[oc]], axis=2)  # (N, 2, d)
+        Jc[:, :, :6] *= (pose_col[oi] >= 0)[:, None, None]
         J_pt = J_X @ R_o  # (N, 2, 3)
-        # camera-side Jacobian as a sparse (2N, n_c) matrix
-        rows, cols, vals = [], [], []
-        obs_rows = np.arange(2 * len(oi)).reshape(-1, 2)
-        m = pose_col[oi] >= 0
-        if m.any():
-            rr = np.repeat(obs_rows[m][:, :, None], 6, axis=2)
-            cc = np.repeat((pose_col[oi[m]][:, None] + np.arange(6))[:, None, :], 2, axis=1)
-            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(J_pose[m].ravel())
-        for c in np.nonzero(intr_k)[0]:
-            m = oc == c
-            k = intr_k[c]
-            J_i = J_U[m] @ p.param_maps[c]
-            rr = np.repeat(obs_rows[m][:, :, None], k, axis=2)
-            cc = np.broadcast_to(intr_col[c] + np.arange(k), rr.shape)
-            rows.append(rr.ravel()), cols.append(cc.ravel()), vals.append(J_i.ravel())
-        Jc = sp.csr_matrix(
-            (np.concatenate(vals) if vals else [], (np.concatenate(rows) if rows else [], np.concatenate(cols) if cols else [])),
-            shape=(2 * len(oi), n_c),
-        )
-        wr = np.repeat(w, 2)
-        rv = r.ravel()
-        mp = pt_col[op] >= 0
-        # point side: Jp as sparse (2N, 3 n_p)
-        rr = np.repeat(obs_rows[mp][:, :, None], 3, axis=2)
-        cc = np.repeat((3 * pt_col[op[mp]][:, None] + np.arange(3))[:, None, :], 2, axis=1)
-        Jp = sp.csr_matrix((J_pt[mp].ravel(), (rr.ravel(), cc.ravel())), shape=(2 * len(oi), 3 * n_p))
-        WJc = Jc.multiply(wr[:, None]).tocsr()
-        U = (Jc.T @ WJc).toarray()
-        g_c = WJc.T @ rv
-        V = np.zeros((n_p, 3, 3))
-        np.add.at(V, pt_col[op[mp]], np.einsum("nki,nkj,n->nij", J_pt[mp], J_pt[mp], w[mp]))
-        g_p = np.zeros((n_p, 3))
-        np.add.at(g_p, pt_col[op[mp]], np.einsum("nki,nk,n->ni", J_pt[mp], r[mp], w[mp]))
-        Wcp = (WJc.T @ Jp).tocsr()  # (n_c, 3 n_p)
+        # normal-equation blocks
+        JcT_w = Jc.transpose(0, 2, 1) * w[:, None, None]  # (N, d, 2)
+        JpT_w = J_pt.transpose(0, 2, 1) * w[:, None, None]  # (N, 3, 2)
+        U = _sum_matrix(u_index, JcT_w @ Jc, n_c + 1)[:n_c, :n_c]
+        g_c = np.bincount(cols.ravel(), weights=(JcT_w @ r[:, :, None]).ravel(), minlength=n_c + 1)[:n_c]
+        Wo = JcT_w @ J_pt  # (N, d, 3)
+        V = _sum_blocks(opc[has_pt], (JpT_w @ J_pt)[has_pt], n_p)
+        g_p = _sum_blocks(opc[has_pt], (JpT_w @ r[:, :, None])[has_pt, :, 0], n_p)
         while True:
             Ud = U + lam * np.diag(np.maximum(np.diag(U), 1e-9))
             Vd = V + lam * np.maximum(np.einsum("nii->ni", V), 1e-9)[:, :, None] * np.eye(3)
             Vinv = np.linalg.inv(Vd)
-            Vinv_sp = sp.bsr_matrix((Vinv, np.arange(n_p), np.arange(n_p + 1)), shape=(3 * n_p, 3 * n_p)).tocsr()
-            WV = Wcp @ Vinv_sp
-            S = Ud - (WV @ Wcp.T).toarray()
-            rhs = -(g_c - WV @ g_p.ravel())
+            # reduced camera system S = U - Σ_points W Vinv Wᵀ, rhs = -(g_c - Σ W Vinv g_p)
+            WV = Wo @ Vinv[np.maximum(opc, 0)]  # (N, d, 3)
+            blocks = WV[pair_a] @ Wo[pair_b].transpose(0, 2, 1)
+            S = Ud - _sum_matrix(s_index, blocks, n_c + 1)[:n_c, :n_c]
+            Vg = (Vinv @ g_p[:, :, None])[:, :, 0]
+            wvg = (Wo[has_pt] @ Vg[opc[has_pt]][:, :, None])[:, :, 0]
+            rhs = -(g_c - np.bincount(cols[has_pt].ravel(), weights=wvg.ravel(), minlength=n_c + 1)[:n_c])
             try:
                 if n_c <= options.dense_limit:
                     dc = cho_solve(cho_factor(S), rhs) if n_c else np.zeros(0)
@@ -169,16 +206,25 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            dp = np.einsum("nij,nj->ni", Vinv, -g_p - (Wcp.T @ dc).reshape(-1, 3))
+            dc_full = np.r_[dc, 0.0]
+            back = _sum_blocks(opc[has_pt], (Wo[has_pt].transpose(0, 2, 1) @ dc_full[cols[has_pt]][:, :, None])[:, :, 0], n_p)
+            dp = (Vinv @ (-g_p - back)[:, :, None])[:, :, 0]
             saved = (p.R.copy(), p.t.copy(), p.points.copy(), p.unified.copy())
             _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col)
             new_residual = _residuals(p)
             new_cost = _cost((new_residual**2).sum(1), s2)
             if np.isfinite(new_cost) and new_cost < cost:
-                lam = max(lam / 3, 1e-12)
+                # Nielsen's update from the gain ratio of actual to predicted decrease
+                predicted = 0.5 * (dc @ (lam * np.maximum(np.diag(U), 1e-9) * dc - g_c)
+                                   + np.sum(dp * (lam * np.maximum(np.einsum("nii->ni", V), 1e-9) * dp - g_p)))
+                rho = (cost - new_cost) / max(predicted, 1e-300)
+                lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
+                lam = max(lam, 1e-12)
+                nu = 2.0
                 break
             p.R[:], p.t[:], p.points[:], p.unified[:] = saved
-            lam *= 4
+            lam *= nu
+            nu *= 2
             if lam > 1e12:
                 new_cost = cost
                 break

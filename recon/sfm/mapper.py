@@ -76,13 +76,14 @@ class IncrementalMapper:
 
     # --- helpers --------------------------------------------------------------------------------
     def _normalised(self, model: Model, image: int, kp_idx: np.ndarray) -> np.ndarray:
+        """Normalised coordinates of keypoints, all of an image unprojected once per intrinsics value."""
         cam = self.data.image_camera[image]
-        return unproject(self.data.keypoints[image][kp_idx], model.unified[cam])
-
-    def _track_obs(self, model: Model, track: int) -> np.ndarray:
-        """Elements of a track whose image is registered in ``model``."""
-        el = self.tracks.elements[track]
-        return el[[i in model.R for i in el[:, 0]]]
+        key = (image, model.unified[cam].tobytes())
+        if key not in self.normalised_cache:
+            if len(self.normalised_cache) > 4 * self.n_images:
+                self.normalised_cache.clear()
+            self.normalised_cache[key] = unproject(self.data.keypoints[image], model.unified[cam])
+        return self.normalised_cache[key][kp_idx]
 
     def _triangulate(self, model: Model, track: int) -> bool:
         """Multi-view DLT of a track's registered observations, with angle, depth and error checks."""
@@ -217,9 +218,11 @@ class IncrementalMapper:
         return new
 
     def _retriangulate(self, model: Model) -> int:
+        registered = np.zeros(self.n_images, bool)
+        registered[list(model.R)] = True
         new = 0
-        for track in range(len(self.tracks.elements)):
-            if track not in model.points and self._triangulate(model, track):
+        for track, el in enumerate(self.tracks.elements):
+            if track not in model.points and registered[el[:, 0]].sum() >= 2 and self._triangulate(model, track):
                 new += 1
         return new
 
@@ -249,7 +252,11 @@ class IncrementalMapper:
             param_maps=maps, obs_image=np.array(oi), obs_point=np.array(op), obs_xy=np.array(xy),
             image_camera=self.data.image_camera[images], variable_images=var,
         )
-        report = solve(problem, BAOptions(loss_scale=self.opt.ba_loss_scale, max_iterations=self.opt.ba_max_iterations))
+        if variable is not None:  # local: a few iterations, the global ones finish the job
+            ba = BAOptions(self.opt.ba_loss_scale, self.opt.local_ba_max_iterations, 1e-4)
+        else:
+            ba = BAOptions(self.opt.ba_loss_scale, self.opt.ba_max_iterations, 1e-6 if final else 1e-5)
+        report = solve(problem, ba)
         model.ba_seconds += report.seconds
         model.ba_runs += 1
         for k, img in enumerate(images):
@@ -260,14 +267,34 @@ class IncrementalMapper:
 
     def _filter(self, model: Model, point_ids) -> None:
         """Drop observations over the reprojection threshold, and points that lost support or angle."""
-        for p in point_ids:
-            el = self.tracks.elements[p]
-            act = np.nonzero(model.active[p])[0]
-            err, depth = self._obs_errors(model, model.points[p], el[act])
-            model.active[p][act[(err >= self.opt.max_reproj_error) | (depth <= 0)]] = False
-            act = np.nonzero(model.active[p])[0]
-            centres = [-(model.R[el[a, 0]].T @ model.t[el[a, 0]]) for a in act]
-            if len(act) < 2 or _max_angle_deg(model.points[p], centres) < self.opt.min_tri_angle_deg:
+        point_ids = [p for p in point_ids if p in model.points]
+        if not point_ids:
+            return
+        elements = [self.tracks.elements[p][model.active[p]] for p in point_ids]
+        positions = [np.nonzero(model.active[p])[0] for p in point_ids]
+        counts = np.array([len(e) for e in elements])
+        el = np.concatenate(elements)
+        owner = np.repeat(np.arange(len(point_ids)), counts)
+        X = np.stack([model.points[p] for p in point_ids])[owner]
+        imgs = el[:, 0]
+        R = np.stack([model.R[i] for i in imgs])
+        t = np.stack([model.t[i] for i in imgs])
+        Xc = np.einsum("nij,nj->ni", R, X) + t
+        pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
+        obs = np.stack([self.data.keypoints[i][k] for i, k in el])
+        bad = (np.linalg.norm(pix - obs, axis=1) >= self.opt.max_reproj_error) | (Xc[:, 2] <= 0)
+        # unit rays from the camera centres, for the largest angle per point
+        centres = -np.einsum("nji,nj->ni", R, t)
+        rays = X - centres
+        rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+        cos_min = np.cos(np.radians(self.opt.min_tri_angle_deg))
+        start = np.concatenate([[0], np.cumsum(counts)])
+        for n, p in enumerate(point_ids):
+            a, b = start[n], start[n + 1]
+            keep = ~bad[a:b]
+            model.active[p][positions[n][~keep]] = False
+            r = rays[a:b][keep]
+            if len(r) < 2 or (r @ r.T).min() > cos_min:
                 del model.points[p], model.active[p]
 
     # --- driver ---------------------------------------------------------------------------------
