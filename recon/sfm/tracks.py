@@ -1,4 +1,9 @@
-"""Tracks: connected components of verified matches over all images (union-find via scipy)."""
+"""Tracks: connected components of verified matches over all images.
+
+A component that holds two keypoints of one image (a wrong match somewhere in it) is split rather
+than dropped: its matches are joined again, pairs with more inliers first, skipping each join that
+would put two keypoints of one image into one track.
+"""
 
 from __future__ import annotations
 
@@ -18,20 +23,45 @@ class Tracks:
     of_keypoint: list[np.ndarray]
 
 
+def _split_consistently(nodes: np.ndarray, edges: np.ndarray, node_image: np.ndarray) -> list[np.ndarray]:
+    """Union-find over ``edges`` (in order) that never joins two keypoints of one image."""
+    parent = {int(n): int(n) for n in nodes}
+    images = {int(n): {int(node_image[n])} for n in nodes}
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in edges:
+        ra, rb = find(int(a)), find(int(b))
+        if ra == rb or images[ra] & images[rb]:
+            continue
+        if len(images[ra]) < len(images[rb]):
+            ra, rb = rb, ra
+        parent[rb] = ra
+        images[ra] |= images.pop(rb)
+    groups: dict[int, list[int]] = {}
+    for n in parent:
+        groups.setdefault(find(n), []).append(n)
+    return [np.array(g) for g in groups.values() if len(g) >= 2]
+
+
 def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], np.ndarray]) -> Tracks:
-    """Tracks from inlier matches between image indices (i, j); a track that holds two keypoints of
-    one image is inconsistent and dropped."""
+    """Tracks from inlier matches between image indices (i, j)."""
     offsets = np.concatenate([[0], np.cumsum(num_keypoints)])
-    rows, cols = [], []
+    rows, cols, weights = [], [], []
     for (i, j), inl in pair_inliers.items():
         if len(inl):
             rows.append(offsets[i] + inl[:, 0].astype(np.int64))
             cols.append(offsets[j] + inl[:, 1].astype(np.int64))
+            weights.append(np.full(len(inl), len(inl)))
     n = int(offsets[-1])
     of_keypoint = [np.full(k, -1, np.int64) for k in num_keypoints]
     if not rows:
         return Tracks([], of_keypoint)
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     sizes = np.bincount(labels)
@@ -39,11 +69,22 @@ def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], n
     nodes = np.nonzero(sizes[labels] >= 2)[0]
     order = nodes[np.argsort(labels[nodes], kind="stable")]
     splits = np.nonzero(np.diff(labels[order]))[0] + 1
-    elements = []
+    groups, conflicting = [], []
     for group in np.split(order, splits):
         imgs = node_image[group]
-        if len(np.unique(imgs)) != len(imgs):
-            continue
+        (conflicting if len(np.unique(imgs)) != len(imgs) else groups).append(group)
+    if conflicting:
+        bad = np.zeros(n, bool)
+        bad[np.concatenate(conflicting)] = True
+        edge_mask = bad[rows]
+        by_strength = np.argsort(-weights[edge_mask], kind="stable")
+        edges = np.stack([rows[edge_mask], cols[edge_mask]], axis=1)[by_strength]
+        edge_label = labels[edges[:, 0]]
+        for group in conflicting:
+            groups.extend(_split_consistently(group, edges[edge_label == labels[group[0]]], node_image))
+    elements = []
+    for group in groups:
+        imgs = node_image[group]
         track = np.stack([imgs, group - offsets[imgs]], axis=1)
         for i, k in track:
             of_keypoint[i][k] = len(elements)

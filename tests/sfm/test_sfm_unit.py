@@ -50,13 +50,16 @@ def test_dlt_triangulation_is_exact_without_noise():
     np.testing.assert_allclose(_dlt(list(R), list(t), np.array(uv)), X[0], atol=1e-9)
 
 
-def test_tracks_join_matches_and_drop_inconsistent_ones():
+def test_tracks_join_matches_and_split_inconsistent_ones():
     pairs = {(0, 1): np.array([[0, 0], [1, 1]]), (1, 2): np.array([[0, 5], [1, 6]]), (0, 2): np.array([[1, 7]])}
     tracks = build_tracks([3, 3, 8], pairs)
-    # keypoint 1 of image 0 reaches keypoints 6 and 7 of image 2: inconsistent, dropped
-    assert len(tracks.elements) == 1
-    assert sorted(map(tuple, tracks.elements[0])) == [(0, 0), (1, 0), (2, 5)]
-    assert tracks.of_keypoint[0][1] == -1
+    found = sorted(sorted(map(tuple, e)) for e in tracks.elements)
+    # keypoint 1 of image 0 reaches keypoints 6 and 7 of image 2: the weaker pair's match (0-2) is left out
+    assert found == [[(0, 0), (1, 0), (2, 5)], [(0, 1), (1, 1), (2, 6)]]
+    assert tracks.of_keypoint[2][7] == -1
+    for k, e in enumerate(tracks.elements):
+        assert len(set(e[:, 0])) == len(e)
+        assert all(tracks.of_keypoint[i][j] == k for i, j in e)
 
 
 def test_bundle_adjustment_converges_with_noise_and_outliers():
