@@ -52,12 +52,13 @@ def run_recon(images: Path, workspace: Path, until: str = "geometry", overrides=
 
 @pytest.fixture(scope="session")
 def pipeline_runs(tmp_path_factory):
-    """Pipeline runs up to sfm, one per (dataset, variant), computed once per session."""
+    """Pipeline runs up to sfm, computed once per session for each (name, options)."""
     cache = {}
 
-    def get(images: Path, key: str, overrides=(), **kwargs):
+    def get(images: Path, name: str, overrides=(), **kwargs):
+        key = (name, tuple(overrides), tuple(sorted(kwargs.items())))
         if key not in cache:
-            ws_dir = tmp_path_factory.mktemp(key)
+            ws_dir = tmp_path_factory.mktemp(name)
             cache[key] = run_recon(images, ws_dir / "ws", until="sfm", overrides=overrides, **kwargs)
         return cache[key]
 

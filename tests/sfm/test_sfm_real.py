@@ -41,7 +41,7 @@ def test_sfm_with_unknown_focal_against_ground_truth(data_dir, pipeline_runs, na
 def test_sfm_with_known_intrinsics(data_dir, pipeline_runs):
     # measured: AUC@5 93.2, median rotation error 0.16° (issue #4 asks for 95 and 0.1°: not reached yet)
     name = "temple_sparse_ring"
-    ws = pipeline_runs(_images(data_dir, name), name + "_known_K", camera_model="PINHOLE", camera_params=TEMPLE_K,
+    ws = pipeline_runs(_images(data_dir, name), name + "_known_K_fixed", camera_model="PINHOLE", camera_params=TEMPLE_K,
                        overrides=["sfm.fix_intrinsics=true"])
     metrics = evaluate_poses(read_colmap_poses(ws.root / "sparse" / "0"), read_gt_poses(_gt_path(data_dir, name)))
     assert metrics["n_registered"] == 16
