@@ -114,20 +114,18 @@ def _observation_columns(p: BAProblem, pose_col, intr_col, intr_k, n_c: int) -> 
     return cols
 
 
-def _point_pairs(obs_point_col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All ordered pairs (a, b) of observations of the same variable point."""
+def _groups_by_track_length(obs_point_col: np.ndarray) -> list[np.ndarray]:
+    """Observations of the variable points, as (points, L) index arrays, one per track length L."""
     valid = np.nonzero(obs_point_col >= 0)[0]
     order = valid[np.argsort(obs_point_col[valid], kind="stable")]
     keys = obs_point_col[order]
     starts = np.r_[0, np.nonzero(np.diff(keys))[0] + 1]
     lengths = np.diff(np.r_[starts, len(order)])
-    # for each observation in a group of length L, pair it with every member of the group
-    rep = np.repeat(lengths, lengths)
-    a = np.repeat(order, rep)
-    group_start = np.repeat(np.repeat(starts, lengths), rep)
-    offset = np.arange(len(a)) - np.repeat(np.cumsum(rep) - rep, rep)
-    b = order[group_start + offset]
-    return a, b
+    groups = []
+    for L in np.unique(lengths):
+        first = starts[lengths == L]
+        groups.append(order[first[:, None] + np.arange(L)])
+    return groups
 
 
 def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
@@ -156,7 +154,7 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     cols = _observation_columns(p, pose_col, intr_col, intr_k, n_c)
     d = cols.shape[1]
     opc = pt_col[op]
-    pair_a, pair_b = _point_pairs(opc)
+    groups = _groups_by_track_length(opc)
     k_max = d - 6
     maps = np.zeros((n_cam, 8, k_max))
     for c in range(n_cam):
@@ -167,7 +165,8 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     lam, nu = 1e-4, 2.0
     has_pt = opc >= 0
     u_index = _block_index(cols, cols, n_c + 1)
-    s_index = _block_index(cols[pair_a], cols[pair_b], n_c + 1)
+    # per group: the flat positions in S of its points' (L·d) × (L·d) blocks
+    s_index = [_block_index(cols[g].reshape(len(g), -1), cols[g].reshape(len(g), -1), n_c + 1) for g in groups]
     for iteration in range(options.max_iterations):
         R_o = p.R[oi]
         Xc = np.einsum("nij,nj->ni", R_o, p.points[op]) + p.t[oi]
@@ -191,9 +190,13 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
             Vd = V + lam * np.maximum(np.einsum("nii->ni", V), 1e-9)[:, :, None] * np.eye(3)
             Vinv = np.linalg.inv(Vd)
             # reduced camera system S = U - Σ_points W Vinv Wᵀ, rhs = -(g_c - Σ W Vinv g_p)
-            WV = Wo @ Vinv[np.maximum(opc, 0)]  # (N, d, 3)
-            blocks = WV[pair_a] @ Wo[pair_b].transpose(0, 2, 1)
-            S = Ud - _sum_matrix(s_index, blocks, n_c + 1)[:n_c, :n_c]
+            reduction = np.zeros((n_c + 1) ** 2)
+            for g, index in zip(groups, s_index):
+                n_g, L = g.shape
+                Wg = Wo[g].reshape(n_g, L * d, 3)  # the point's W, stacked over its observations
+                blocks = (Wg @ Vinv[opc[g[:, 0]]]) @ Wg.transpose(0, 2, 1)
+                reduction += np.bincount(index, weights=blocks.ravel(), minlength=(n_c + 1) ** 2)
+            S = Ud - reduction.reshape(n_c + 1, n_c + 1)[:n_c, :n_c]
             Vg = (Vinv @ g_p[:, :, None])[:, :, 0]
             wvg = (Wo[has_pt] @ Vg[opc[has_pt]][:, :, None])[:, :, 0]
             rhs = -(g_c - np.bincount(cols[has_pt].ravel(), weights=wvg.ravel(), minlength=n_c + 1)[:n_c])
