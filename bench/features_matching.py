@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def ours(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
@@ -34,17 +35,11 @@ def ours(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
 
 
 def colmap(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
-    import pycolmap
+    from colmap_reference import extract_and_match
 
-    pycolmap.logging.minloglevel = 2
     db = work / "colmap.db"
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = workers
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = workers
     t0 = time.perf_counter()
-    pycolmap.extract_features(str(db), str(images), extraction_options=extraction, device=pycolmap.Device.cpu)
-    pycolmap.match_exhaustive(str(db), matching_options=matching, device=pycolmap.Device.cpu)
+    extract_and_match(db, images, workers)
     return time.perf_counter() - t0, *inliers(db)
 
 

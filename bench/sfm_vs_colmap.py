@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def images_of(dataset: Path) -> Path:
@@ -51,16 +52,11 @@ def run_recon(images: Path, work: Path, workers: int, overrides: list[str]) -> t
 
 def run_colmap(images: Path, work: Path, workers: int) -> tuple[float, Path | None]:
     import pycolmap
+    from colmap_reference import extract_and_match
 
-    pycolmap.logging.minloglevel = 2
     db = work / "colmap.db"
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = workers
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = workers
     t0 = time.perf_counter()
-    pycolmap.extract_features(str(db), str(images), extraction_options=extraction, device=pycolmap.Device.cpu)
-    pycolmap.match_exhaustive(str(db), matching_options=matching, device=pycolmap.Device.cpu)
+    extract_and_match(db, images, workers)
     models = pycolmap.incremental_mapping(str(db), str(images), str(work / "colmap"))
     seconds = time.perf_counter() - t0
     if not models:

@@ -65,10 +65,6 @@ def _residuals(p: BAProblem):
     return pix - p.obs_xy
 
 
-def reprojection_errors(p: BAProblem) -> np.ndarray:
-    return np.linalg.norm(_residuals(p), axis=1)
-
-
 def total_cost(p: BAProblem, options: BAOptions | None = None) -> float:
     s2 = (options or BAOptions()).loss_scale ** 2
     return _cost((_residuals(p) ** 2).sum(1), s2)

@@ -16,10 +16,10 @@ import numpy as np
 
 from recon.camera.projection import EXTRA_PARAMS, FOCAL_PARAMS, param_map, project, unproject
 from recon.config import SfmOptions
+from recon.features.verify import CALIBRATED, PLANAR, UNCALIBRATED
 from recon.sfm.ba import BAOptions, BAProblem, solve
 from recon.sfm.tracks import Tracks, build_tracks
 
-CALIBRATED, UNCALIBRATED, PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC = 2, 3, 4, 5, 6
 
 
 @dataclass
@@ -116,10 +116,12 @@ class IncrementalMapper:
         return True
 
     def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray):
+        """Reprojection errors (pixels) and depths of point(s) X — one (3,) or one per element — in
+        the images of ``elements`` (rows of image index, keypoint index)."""
         imgs = elements[:, 0]
         R = np.stack([model.R[i] for i in imgs])
         t = np.stack([model.t[i] for i in imgs])
-        Xc = np.einsum("nij,j->ni", R, X) + t
+        Xc = np.einsum("nij,nj->ni", R, np.broadcast_to(X, (len(imgs), 3))) + t
         pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
         obs = np.stack([self.data.keypoints[i][k] for i, k in elements])
         return np.linalg.norm(pix - obs, axis=1), Xc[:, 2]
@@ -276,15 +278,11 @@ class IncrementalMapper:
         el = np.concatenate(elements)
         owner = np.repeat(np.arange(len(point_ids)), counts)
         X = np.stack([model.points[p] for p in point_ids])[owner]
-        imgs = el[:, 0]
-        R = np.stack([model.R[i] for i in imgs])
-        t = np.stack([model.t[i] for i in imgs])
-        Xc = np.einsum("nij,nj->ni", R, X) + t
-        pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
-        obs = np.stack([self.data.keypoints[i][k] for i, k in el])
-        bad = (np.linalg.norm(pix - obs, axis=1) >= self.opt.max_reproj_error) | (Xc[:, 2] <= 0)
+        errors, depths = self._obs_errors(model, X, el)
+        bad = (errors >= self.opt.max_reproj_error) | (depths <= 0)
         # unit rays from the camera centres, for the largest angle per point
-        centres = -np.einsum("nji,nj->ni", R, t)
+        centre = {i: -(model.R[i].T @ model.t[i]) for i in model.R}
+        centres = np.stack([centre[i] for i in el[:, 0]])
         rays = X - centres
         rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
         cos_min = np.cos(np.radians(self.opt.min_tri_angle_deg))
