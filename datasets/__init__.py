@@ -1,1 +1,1 @@
-"""Dataset helpers: locating the shared datasets, ground-truth loaders (see ``loaders``)."""
+"""Dataset helpers: locating the shared datasets (``loaders``) and synthetic scenes with exact ground truth (``synthetic``)."""

@@ -72,3 +72,19 @@ def copy_images(src: Path, dst: Path, names=None) -> Path:
         if p.suffix.lower() in (".png", ".jpg", ".jpeg") and (names is None or p.name in names):
             shutil.copy(p, dst / p.name)
     return dst
+
+
+@pytest.fixture(scope="session")
+def synthetic_scene(tmp_path_factory):
+    """Synthetic scenes rendered once per session: ``synthetic_scene(name, n_views)`` → its folder."""
+    from datasets.synthetic import write_scene
+
+    cache = {}
+
+    def get(name: str, n_views: int | None = None) -> Path:
+        key = (name, n_views)
+        if key not in cache:
+            cache[key] = write_scene(name, tmp_path_factory.mktemp(f"synthetic_{name}"), n_views=n_views)
+        return cache[key]
+
+    return get

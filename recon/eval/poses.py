@@ -122,7 +122,7 @@ def read_colmap_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 def read_gt_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Middlebury ``*_par.txt``, a folder of Strecha ``.camera`` files, or a COLMAP model folder."""
-    from datasets.loaders import read_middlebury_par, read_strecha_folder
+    from recon.io.groundtruth import read_middlebury_par, read_strecha_folder
 
     path = Path(path)
     if path.is_file() and path.name.endswith("_par.txt"):

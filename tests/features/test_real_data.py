@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datasets.loaders import read_middlebury_par, read_strecha_folder
+from recon.io.groundtruth import read_middlebury_par, read_strecha_folder
 from recon.features.verify import CALIBRATED
 from recon.geometry import quat_to_rotmat, rotation_angle_deg, skew
 from recon.io.database import pair_id

@@ -1,0 +1,288 @@
+"""Synthetic scenes with exact ground truth: textured meshes rendered from known cameras.
+
+Each scene is a triangle mesh (metres, z up) with a non-repeating procedural albedo (3D value noise
+over several octaves, so no two surface patches look alike) and Lambertian shading from a fixed
+light, so a surface point has the same colour in every view. Rendering casts one ray per sub-pixel
+(Open3D's CPU ray caster), 2×2 super-sampled for the colour; the depth is the exact z-depth of the ray
+through each pixel centre.
+
+Layout written by ``write_scene(name, out)``::
+
+    out/images/view_XX.png      rendered photographs (8-bit RGB)
+    out/gt/sparse/              COLMAP text model of the true PINHOLE cameras (cam_from_world)
+    out/gt/depth/view_XX.pfm    z-depth in metres of each pixel centre, inf where the ray misses
+    out/gt/mesh.ply             the scene mesh
+    out/gt/points.ply           200 000 points sampled uniformly on the parts seen by a camera
+    out/scene.json              name, image size, extent (diagonal of the mesh's bounding box, m)
+
+Conventions: x = K (R X + t), COLMAP's pixel centres (pixel (0, 0) is centred at (0.5, 0.5)).
+Usage: ``python -m datasets.synthetic object OUT`` (scenes: object, building).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+SCENES = ("object", "building")
+LIGHT = np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])
+
+
+@dataclass
+class View:
+    name: str
+    K: np.ndarray
+    R: np.ndarray  # cam_from_world
+    t: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+
+def look_at(center, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """cam_from_world (R, t) of a camera at ``center`` looking at ``target`` (x right, y down, z forward)."""
+    center, target = np.asarray(center, float), np.asarray(target, float)
+    z = target - center
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ center
+
+
+def _box(size, center):
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_box(*size)
+    m.translate(np.asarray(center, float) - np.asarray(size, float) / 2)
+    return m
+
+
+def _subdivide(mesh, max_edge: float):
+    """Split big triangles so points sampled per vertex and per triangle stay dense."""
+    while True:
+        v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2).max()
+        if edges <= max_edge:
+            return mesh
+        mesh = mesh.subdivide_midpoint(1)
+
+
+def build_mesh(name: str):
+    """The scene's triangle mesh (Open3D legacy), metres, z up, ground at z = 0."""
+    import open3d as o3d
+
+    if name == "object":
+        parts = [_box((4.0, 4.0, 0.02), (0, 0, -0.01)),
+                 _box((0.8, 0.6, 0.5), (0, 0, 0.25)),
+                 _box((0.3, 0.3, 0.3), (0.5, -0.45, 0.15))]
+        sphere = o3d.geometry.TriangleMesh.create_sphere(0.3, resolution=40)
+        sphere.translate((-0.1, 0.05, 0.8))
+        cylinder = o3d.geometry.TriangleMesh.create_cylinder(0.15, 0.9, resolution=40)
+        cylinder.translate((-0.6, 0.5, 0.45))
+        parts += [sphere, cylinder]
+    elif name == "building":
+        parts = [_box((14.0, 10.0, 0.05), (0, 0, -0.025)),
+                 _box((5.0, 2.0, 3.0), (0, 0, 1.5)),          # main block
+                 _box((2.0, 3.0, 2.0), (-3.5, 0.5, 1.0)),     # wing
+                 _box((1.2, 0.6, 0.8), (1.0, 1.3, 0.4)),      # porch
+                 _box((5.2, 2.2, 0.2), (0, 0, 3.1)),          # roof slab
+                 _box((0.8, 0.8, 0.9), (1.6, -0.2, 3.65))]    # chimney block
+    else:
+        raise ValueError(f"unknown synthetic scene {name!r}; choose from {', '.join(SCENES)}")
+    mesh = o3d.geometry.TriangleMesh()
+    for p in parts:
+        mesh += p
+    mesh.remove_duplicated_vertices()
+    return mesh
+
+
+def cameras(name: str, width: int = 640, height: int = 480) -> list[View]:
+    """The scene's true cameras: neighbouring views at most 15° apart (see NOTES: periodic textures
+    and wide gaps mislead SfM)."""
+    f = 0.85 * width
+    K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    views = []
+    if name == "object":
+        for i in range(24):
+            a = 2 * np.pi * i / 24
+            c = (2.6 * np.cos(a), 2.6 * np.sin(a), 1.5 + 0.2 * np.sin(3 * a))
+            R, t = look_at(c, (0, 0, 0.4))
+            views.append(View(f"view_{i:02d}.png", K, R, t, width, height))
+    elif name == "building":
+        for i in range(14):
+            a = np.deg2rad(-150 + 120 * i / 13)
+            c = (9.0 * np.cos(a), 9.0 * np.sin(a), 1.7)
+            R, t = look_at(c, (-0.5, 0.3, 1.4))
+            views.append(View(f"view_{i:02d}.png", K, R, t, width, height))
+    else:
+        raise ValueError(f"unknown synthetic scene {name!r}; choose from {', '.join(SCENES)}")
+    return views
+
+
+def value_noise(points: np.ndarray, frequency: float, table: np.ndarray) -> np.ndarray:
+    """Smooth, non-periodic noise in [0, 1], one column per column of ``table`` (a hashed lattice of
+    random values), at ``frequency`` cells per metre: trilinear with smoothstep weights."""
+    p = points * frequency
+    base = np.floor(p).astype(np.int64)
+    w = (p - base).astype(np.float32)
+    w = w * w * (3 - 2 * w)
+    hx = base[:, 0] * 73856093, base[:, 1] * 19349663, base[:, 2] * 83492791
+    step = (73856093, 19349663, 83492791)
+    out = np.zeros((len(points), table.shape[1]), np.float32)
+    mask = len(table) - 1
+    for dx in (0, 1):
+        wx = w[:, 0] if dx else 1 - w[:, 0]
+        for dy in (0, 1):
+            wxy = wx * (w[:, 1] if dy else 1 - w[:, 1])
+            hxy = (hx[0] + dx * step[0]) ^ (hx[1] + dy * step[1])
+            for dz in (0, 1):
+                weight = wxy * (w[:, 2] if dz else 1 - w[:, 2])
+                out += weight[:, None] * table[(hxy ^ (hx[2] + dz * step[2])) & mask]
+    return out
+
+
+def albedo(points: np.ndarray, seed: int = 7, base_frequency: float = 3.0) -> np.ndarray:
+    """RGB albedo in [0, 1] of surface points (N×3 metres), the same from every view."""
+    table = np.random.default_rng(seed).random((1 << 16, 3), dtype=np.float32)
+    rgb = np.zeros((len(points), 3), np.float32)
+    total = 0.0
+    for octave in range(6):
+        amp = 0.7 ** octave
+        total += amp
+        rgb += amp * value_noise(points, base_frequency * 2**octave, table)
+    rgb /= total
+    grey = rgb.mean(1, keepdims=True)
+    rgb = 0.5 + 2.2 * (rgb - 0.5) + 0.6 * (rgb - grey)  # stretch contrast: noise sums crowd 0.5
+    return np.clip(rgb, 0.02, 0.98)
+
+
+def _ray_scene(mesh):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    return scene
+
+
+def _cast(scene, view: View, u: np.ndarray, v: np.ndarray):
+    """Hit distance in units of the ray direction, whose camera-frame z is 1 (so t = z-depth)."""
+    import open3d as o3d
+
+    pix = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    dirs = (np.linalg.inv(view.K) @ pix.T).T @ view.R  # camera rays rotated into the world
+    origins = np.broadcast_to(view.center, dirs.shape)
+    rays = o3d.core.Tensor(np.hstack([origins, dirs]).astype(np.float32))
+    hit = scene.cast_rays(rays)
+    t = hit["t_hit"].numpy().astype(np.float64)
+    normals = hit["primitive_normals"].numpy().astype(np.float64)
+    return t, origins + dirs * np.where(np.isfinite(t), t, 0)[:, None], normals
+
+
+def render(scene, view: View, supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(rgb uint8 H×W×3, z-depth float32 H×W with inf where nothing is hit)."""
+    h, w, s = view.height, view.width, supersample
+    sub = (np.arange(s) + 0.5) / s
+    u = (np.arange(w)[None, :, None, None] + sub[None, None, None, :]).repeat(h, 0).repeat(s, 2)
+    v = (np.arange(h)[:, None, None, None] + sub[None, None, :, None]).repeat(w, 1).repeat(s, 3)
+    t, points, normals = _cast(scene, view, u.ravel(), v.ravel())
+    hit = np.isfinite(t)
+    colour = np.tile([0.55, 0.62, 0.70], (len(t), 1))  # flat sky
+    shade = 0.35 + 0.65 * np.abs(normals[hit] @ LIGHT)
+    colour[hit] = albedo(points[hit]) * shade[:, None]
+    rgb = colour.reshape(h, w, s * s, 3).mean(axis=2)
+    uc, vc = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    depth, _, _ = _cast(scene, view, uc.ravel(), vc.ravel())
+    return (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8), depth.reshape(h, w).astype(np.float32)
+
+
+def _visible_samples(mesh, scene, views: list[View], n: int, seed: int = 0) -> np.ndarray:
+    """``n`` points sampled uniformly on the surface, kept where at least one camera sees them."""
+    import trimesh
+
+    tm = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=False)
+    pts, _ = trimesh.sample.sample_surface(tm, 4 * n, seed=seed)
+    seen = np.zeros(len(pts), bool)
+    for view in views:
+        X = pts @ view.R.T + view.t
+        z = X[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (X @ view.K.T)[:, :2] / z[:, None]
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < view.width) & (uv[:, 1] >= 0) & (uv[:, 1] < view.height)
+        idx = np.flatnonzero(inside & ~seen)
+        if len(idx) == 0:
+            continue
+        t, _, _ = _cast(scene, view, uv[idx, 0], uv[idx, 1])
+        seen[idx[np.abs(t - z[idx]) < 1e-3 * z[idx] + 1e-4]] = True
+    pts = pts[seen]
+    rng = np.random.default_rng(seed)
+    return pts[rng.choice(len(pts), size=min(n, len(pts)), replace=False)]
+
+
+def write_scene(name: str, out: Path, width: int = 640, height: int = 480, n_views: int | None = None) -> Path:
+    """Render scene ``name`` into ``out`` (see the module docstring); returns ``out``."""
+    import cv2
+
+    from recon.io.colmap_model import write_cameras_model
+    from recon.io.maps import write_pfm
+    from recon.io.ply import PointCloud, write_mesh, write_ply
+
+    out = Path(out)
+    mesh = build_mesh(name)
+    views = cameras(name, width, height)
+    if n_views is not None:
+        views = views[:n_views]
+    scene = _ray_scene(mesh)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    for view in views:
+        rgb, depth = render(scene, view)
+        cv2.imwrite(str(out / "images" / view.name), rgb[..., ::-1])
+        write_pfm(out / "gt" / "depth" / (Path(view.name).stem + ".pfm"), depth)
+    write_cameras_model(out / "gt" / "sparse", {v.name: (v.K, v.R, v.t, v.width, v.height) for v in views})
+    write_mesh(out / "gt" / "mesh.ply", np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    write_ply(out / "gt" / "points.ply", PointCloud(_visible_samples(mesh, scene, views, 200_000)))
+    lo, hi = mesh.get_min_bound(), mesh.get_max_bound()
+    (out / "scene.json").write_text(json.dumps({
+        "name": name, "width": width, "height": height, "views": [v.name for v in views],
+        "extent_m": float(np.linalg.norm(hi - lo)), "bbox_min": lo.tolist(), "bbox_max": hi.tolist()}, indent=2))
+    return out
+
+
+def load_views(root: Path) -> list[View]:
+    """The true cameras of a scene written by ``write_scene``."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(Path(root) / "gt" / "sparse"))
+    views = []
+    for image in sorted(rec.images.values(), key=lambda im: im.name):
+        cam = rec.cameras[image.camera_id]
+        pose = image.cam_from_world()
+        views.append(View(image.name, cam.calibration_matrix(), pose.rotation.matrix(),
+                          np.asarray(pose.translation), cam.width, cam.height))
+    return views
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Render a synthetic scene with exact ground truth.")
+    parser.add_argument("scene", choices=SCENES)
+    parser.add_argument("output", type=Path)
+    parser.add_argument("--size", default="640x480", help="WIDTHxHEIGHT (default %(default)s)")
+    parser.add_argument("--views", type=int, help="render only the first N views")
+    args = parser.parse_args(argv)
+    width, height = (int(x) for x in args.size.lower().split("x"))
+    write_scene(args.scene, args.output, width, height, args.views)
+    print(f"wrote {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

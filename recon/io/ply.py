@@ -1,0 +1,107 @@
+"""Point clouds and meshes on disk (PLY), the one place that reads and writes them.
+
+A ``PointCloud`` is positions (N×3 float64, scene units) with optional per-point colours (uint8
+RGB), normals (unit vectors) and named scalar fields (float32), written as binary little-endian PLY.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from recon import ReconError
+from recon.io.atomic import write_bytes
+
+
+@dataclass
+class PointCloud:
+    points: np.ndarray
+    colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    scalars: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def write_ply(path: Path, cloud: PointCloud) -> None:
+    n = len(cloud.points)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if cloud.normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if cloud.colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    fields += [(name, "<f4") for name in cloud.scalars]
+    rows = np.empty(n, dtype=fields)
+    for i, axis in enumerate("xyz"):
+        rows[axis] = cloud.points[:, i]
+    if cloud.normals is not None:
+        for i, axis in enumerate(("nx", "ny", "nz")):
+            rows[axis] = cloud.normals[:, i]
+    if cloud.colors is not None:
+        for i, channel in enumerate(("red", "green", "blue")):
+            rows[channel] = cloud.colors[:, i]
+    for name, values in cloud.scalars.items():
+        rows[name] = values
+    ply_type = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header += [f"property {ply_type[t]} {name}" for name, t in fields]
+    header += ["end_header", ""]
+    write_bytes(Path(path), "\n".join(header).encode() + rows.tobytes())
+
+
+def read_point_cloud(path: Path, mesh_samples: int = 0) -> PointCloud:
+    """Vertices of a PLY/OBJ/STL/GLB file; a file with faces is sampled uniformly on its surface
+    instead when ``mesh_samples`` > 0 (colours and normals dropped)."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise ReconError(f"{path}: no such point cloud or mesh file")
+    try:
+        geom = trimesh.load(path, process=False)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise ReconError(f"{path}: cannot read ({type(exc).__name__}: {exc})") from None
+    if isinstance(geom, trimesh.Scene):
+        geom = geom.to_geometry() if hasattr(geom, "to_geometry") else geom.dump(concatenate=True)
+    if isinstance(geom, trimesh.Trimesh) and len(geom.faces) and mesh_samples > 0:
+        pts, _ = trimesh.sample.sample_surface_even(geom, mesh_samples, seed=0)
+        return PointCloud(np.asarray(pts, np.float64))
+    vertices = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), np.float64)
+    if len(vertices) == 0:
+        raise ReconError(f"{path}: holds no points")
+    colors = None
+    visual_colors = getattr(geom, "colors", None)
+    if visual_colors is None and hasattr(geom, "visual"):
+        visual_colors = getattr(geom.visual, "vertex_colors", None)
+    if visual_colors is not None and len(visual_colors) == len(vertices):
+        colors = np.asarray(visual_colors)[:, :3].astype(np.uint8)
+    return PointCloud(vertices, colors)
+
+
+def read_mesh(path: Path):
+    """A triangle mesh (trimesh.Trimesh); a clear error when the file has no faces."""
+    import trimesh
+
+    path = Path(path)
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:
+        raise ReconError(f"{path}: cannot read a mesh ({type(exc).__name__}: {exc})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ReconError(f"{path}: holds no triangles")
+    return mesh
+
+
+def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """PLY, OBJ or GLB by the suffix, atomically."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colors, process=False)
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in ("ply", "obj", "glb"):
+        raise ReconError(f"{path}: mesh format .{suffix} not supported (ply, obj, glb)")
+    data = mesh.export(file_type=suffix)
+    write_bytes(Path(path), data.encode() if isinstance(data, str) else data)

@@ -1,0 +1,73 @@
+"""Registration of point clouds: coarse Sim(3) (scale from spread, FPFH + RANSAC) and ICP (Open3D).
+
+Transforms are 4×4 matrices T = [sR | t] mapping source coordinates onto the target's frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _o3d_cloud(points: np.ndarray, voxel: float):
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    pc = pc.voxel_down_sample(voxel)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+    return pc
+
+
+def _spread(points: np.ndarray) -> tuple[np.ndarray, float]:
+    centre = np.median(points, axis=0)
+    return centre, float(np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=1))))
+
+
+def coarse_sim3(src: np.ndarray, dst: np.ndarray, voxel: float | None = None, seed: int = 0) -> np.ndarray:
+    """Scale from the ratio of RMS spreads, then rotation and translation by FPFH feature matching
+    with RANSAC on voxel-down-sampled copies (``voxel`` defaults to 1/40 of the target's spread)."""
+    import open3d as o3d
+
+    c_src, r_src = _spread(src)
+    c_dst, r_dst = _spread(dst)
+    scale = r_dst / r_src
+    voxel = voxel or r_dst / 40
+    scaled = (src - c_src) * scale + c_dst
+    a, b = _o3d_cloud(scaled, voxel), _o3d_cloud(dst, voxel)
+    feature = o3d.pipelines.registration.compute_fpfh_feature
+    param = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+    fa, fb = feature(a, param), feature(b, param)
+    o3d.utility.random.seed(seed)
+    reg = o3d.pipelines.registration
+    result = reg.registration_ransac_based_on_feature_matching(
+        a, b, fa, fb, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(200000, 0.999))
+    pre = np.eye(4)
+    pre[:3, :3] *= scale
+    pre[:3, 3] = c_dst - scale * c_src
+    return np.asarray(result.transformation) @ pre
+
+
+def icp_sim3(src: np.ndarray, dst: np.ndarray, init: np.ndarray, voxel: float | None = None,
+             with_scale: bool = True) -> np.ndarray:
+    """Refine ``init`` by point-to-point ICP (with scale) at shrinking distances, then point-to-plane."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    _, r_dst = _spread(dst)
+    voxel = voxel or r_dst / 100
+    a, b = _o3d_cloud(src, voxel), _o3d_cloud(dst, voxel)
+    T = np.asarray(init, np.float64)
+    for factor in (8, 4, 2):
+        T = reg.registration_icp(a, b, factor * voxel, T, reg.TransformationEstimationPointToPoint(with_scale),
+                                 reg.ICPConvergenceCriteria(max_iteration=50)).transformation
+    # Point-to-plane is rigid: apply it after the scaled transform.
+    a_scaled = o3d.geometry.PointCloud(a).transform(T)
+    a_scaled.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+    fine = reg.registration_icp(a_scaled, b, 1.5 * voxel, np.eye(4), reg.TransformationEstimationPointToPlane(),
+                                reg.ICPConvergenceCriteria(max_iteration=50)).transformation
+    return np.asarray(fine) @ np.asarray(T)
+
+
+def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ T[:3, :3].T + T[:3, 3]

@@ -1,0 +1,99 @@
+"""Synthetic scenes: the rendered images, depths and cameras agree with each other exactly."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+
+from datasets.synthetic import load_views
+from recon.io.maps import read_pfm
+from tests.conftest import run_recon
+
+
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Colours at COLMAP pixel coordinates (pixel centres at integer + 0.5), one row per point."""
+    x, y = u - 0.5, v - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
+            + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
+
+
+def test_scene_files_and_cameras(synthetic_scene):
+    scene = synthetic_scene("object", 8)
+    info = json.loads((scene / "scene.json").read_text())
+    views = load_views(scene)
+    assert [v.name for v in views] == info["views"] and len(views) == 8
+    for a, b in zip(views, views[1:]):  # neighbouring views at most 15° apart
+        cos = np.clip((np.trace(a.R @ b.R.T) - 1) / 2, -1, 1)
+        assert np.degrees(np.arccos(cos)) <= 15.5
+    depth = read_pfm(scene / "gt" / "depth" / "view_00.pfm")
+    assert depth.shape == (info["height"], info["width"])
+    assert np.isfinite(depth).mean() > 0.5 and np.isinf(depth).any()  # the object and the sky
+
+
+def test_gt_depth_warps_one_view_onto_the_next(synthetic_scene):
+    scene = synthetic_scene("object", 8)
+    a, b = load_views(scene)[:2]
+    img_a = cv2.imread(str(scene / "images" / a.name)).astype(np.float32)
+    img_b = cv2.imread(str(scene / "images" / b.name)).astype(np.float32)
+    depth_a = read_pfm(scene / "gt" / "depth" / "view_00.pfm")
+    depth_b = read_pfm(scene / "gt" / "depth" / "view_01.pfm")
+    v, u = np.nonzero(np.isfinite(depth_a))
+    z = depth_a[v, u].astype(float)
+    rays = np.linalg.inv(a.K) @ np.stack([u + 0.5, v + 0.5, np.ones_like(z)])
+    X = a.R.T @ (rays * z - a.t[:, None])                          # world points seen by A
+    Xb = b.R @ X + b.t[:, None]
+    uv = (b.K @ Xb)[:2] / Xb[2]
+    inside = (uv[0] > 1) & (uv[0] < b.width - 1) & (uv[1] > 1) & (uv[1] < b.height - 1)
+    ub, vb, zb = uv[0][inside], uv[1][inside], Xb[2][inside]
+    depth_at_b = depth_b[vb.astype(int), ub.astype(int)]
+    visible = np.abs(depth_at_b - zb) < 0.01 * zb                    # not occluded in B
+    assert visible.mean() > 0.7
+    colour_b = _bilinear(img_b, ub[visible], vb[visible])
+    colour_a = img_a[v[inside][visible], u[inside][visible]]
+    error = np.abs(colour_b - colour_a).mean(axis=1)
+    assert np.median(error) < 6, np.median(error)                     # grey levels of 255
+    # ... whereas a wrong depth (10 % too far) does not warp consistently.
+    Xw = a.R.T @ (rays * z * 1.1 - a.t[:, None])
+    Xbw = b.R @ Xw + b.t[:, None]
+    uvw = (b.K @ Xbw)[:2] / Xbw[2]
+    keep = inside & (uvw[0] > 1) & (uvw[0] < b.width - 1) & (uvw[1] > 1) & (uvw[1] < b.height - 1)
+    wrong = np.abs(_bilinear(img_b, uvw[0][keep], uvw[1][keep]) - img_a[v[keep], u[keep]])
+    assert np.median(wrong.mean(axis=1)) > 3 * np.median(error)
+
+
+def test_colmap_triangulation_with_gt_poses_lies_on_the_mesh(synthetic_scene, tmp_path):
+    import open3d as o3d
+    import pycolmap
+
+    from recon.io.database import Database
+
+    scene = synthetic_scene("object", 8)
+    ws = run_recon(scene / "images", tmp_path / "ws", until="geometry")
+    views = {v.name: v for v in load_views(scene)}
+    with Database(ws.database_path, readonly=True) as db:
+        ids = {im.name: (im.image_id, im.camera_id) for im in db.images()}
+    # The database's camera model (SIMPLE_RADIAL) with the true intrinsics (fx = fy, no distortion).
+    rec = pycolmap.Reconstruction()
+    for name, view in sorted(views.items()):
+        image_id, camera_id = ids[name]
+        if camera_id not in rec.cameras:
+            K = view.K
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(
+                model="SIMPLE_RADIAL", width=view.width, height=view.height,
+                params=[K[0, 0], K[0, 2], K[1, 2], 0.0], camera_id=camera_id))
+        image = pycolmap.Image(name=name, camera_id=camera_id, image_id=image_id)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(view.R), view.t))
+    out = pycolmap.triangulate_points(rec, ws.database_path, scene / "images", tmp_path / "tri")
+    points = np.array([p.xyz for p in out.points3D.values()])
+    assert len(points) > 2000
+    mesh = o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(scene / "gt" / "mesh.ply")))
+    ray_scene = o3d.t.geometry.RaycastingScene()
+    ray_scene.add_triangles(mesh)
+    distance = ray_scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+    extent = json.loads((scene / "scene.json").read_text())["extent_m"]
+    assert np.median(distance) < 1e-3 * extent
+    assert np.mean(distance < 5e-3 * extent) > 0.95
