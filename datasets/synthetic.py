@@ -257,6 +257,17 @@ def write_scene(name: str, out: Path, width: int = 640, height: int = 480, n_vie
     return out
 
 
+def stereo_pair(name: str, left: View, baseline: float):
+    """A rectified stereo pair of the scene: the left camera ``left`` (e.g. one of ``cameras(name)``),
+    the right one the same orientation moved ``baseline`` metres along the left camera's x axis.
+    Returns (left RGB, right RGB, left z-depth), so the true disparity is f·B/Z."""
+    scene = _ray_scene(build_mesh(name))
+    right = View("right.png", left.K, left.R, left.t - np.array([baseline, 0.0, 0.0]), left.width, left.height)
+    rgb_l, depth = render(scene, left)
+    rgb_r, _ = render(scene, right)
+    return rgb_l, rgb_r, depth
+
+
 def load_views(root: Path) -> list[View]:
     """The true cameras of a scene written by ``write_scene``."""
     import pycolmap

@@ -108,7 +108,118 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--missing", choices=("bad", "skip"), default="bad",
                     help="pixels without an estimate count as errors (bad, default) or are left out (skip)")
     st.add_argument("--json", action="store_true", help="print one JSON object")
+    cal = sub.add_parser(
+        "calibrate", help="chessboard calibration of a camera or a stereo rig",
+        description="Detect chessboard corners (sub-pixel), calibrate (OpenCV), drop views whose RMS "
+                    "reprojection error exceeds --max-view-rms, and write calibration.json, calibration.yml, "
+                    "corners.png and (stereo) rectified.png into OUT.")
+    cal.add_argument("images", type=Path, help="folder of chessboard images")
+    cal.add_argument("-o", "--output", type=Path, required=True, metavar="OUT")
+    cal.add_argument("--pattern", default="chessboard:9x6", help="chessboard:COLSxROWS inner corners "
+                     "(default %(default)s)")
+    cal.add_argument("--square", type=float, default=1.0, help="square size in the output units (e.g. 0.025 m)")
+    cal.add_argument("--stereo", nargs=2, metavar=("LEFT_GLOB", "RIGHT_GLOB"),
+                     help="calibrate a rig: globs inside IMAGES for the left and right views, paired in sorted order")
+    cal.add_argument("--max-view-rms", type=float, default=1.0, help="drop views above this RMS (px)")
+
+    st = sub.add_parser(
+        "stereo", help="disparity, depth and a point cloud from a stereo pair",
+        description="Rectify (with --calib), compute the disparity (census-sgm, sgbm or sgbm-wls) with a "
+                    "left-right check and filling, then depth Z = f*B/(d + doffs), its uncertainty, and a "
+                    "coloured cloud through Q. Already rectified pairs need no calibration.")
+    st.add_argument("left", type=Path, nargs="?", help="left image")
+    st.add_argument("right", type=Path, nargs="?", help="right image")
+    st.add_argument("-o", "--output", type=Path, required=True, metavar="OUT")
+    st.add_argument("--sequence", nargs=2, type=Path, metavar=("LEFT_DIR", "RIGHT_DIR"),
+                    help="a sequence of pairs: one result per frame and a cloud merged by ICP")
+    st.add_argument("--calib", type=Path, help="calibration.json from `recon calibrate --stereo`")
+    st.add_argument("--method", choices=("census-sgm", "sgbm", "sgbm-wls"), default="census-sgm")
+    st.add_argument("--num-disparities", type=int, default=64)
+    st.add_argument("--min-disparity", type=int, default=0)
+    st.add_argument("--block-size", type=int, default=5, help="SGBM window (odd)")
+    st.add_argument("--no-fill", action="store_true", help="leave pixels failing the left-right check unknown")
+    st.add_argument("--focal", type=float, help="rectified input without --calib: focal length (px)")
+    st.add_argument("--baseline", type=float, help="rectified input without --calib: baseline (output units)")
+    st.add_argument("--doffs", type=float, default=0.0, help="x difference of the principal points (px)")
+    st.add_argument("--cx", type=float, help="rectified input: principal point x (px, OpenCV; default centre)")
+    st.add_argument("--cy", type=float, help="rectified input: principal point y (px, OpenCV; default centre)")
+    st.add_argument("--voxel", type=float, help="sequence: voxel size of the merged cloud")
     return parser
+
+
+def _cmd_calibrate(args) -> int:
+    import cv2
+
+    from recon.stereo.calibrate import CalibrationOptions, calibrate, corners_picture, write_calibration
+    from recon.stereo.rectify import lines_picture, rectification, rectify_pair
+    from recon.stereo.workflow import _write_png
+
+    kind, _, dims = args.pattern.partition(":")
+    try:
+        cols, rows = (int(x) for x in dims.lower().split("x"))
+    except ValueError:
+        raise ReconError(f"--pattern {args.pattern!r}: expected chessboard:COLSxROWS, e.g. chessboard:9x6") from None
+    if kind != "chessboard":
+        raise ReconError(f"--pattern {args.pattern!r}: only chessboard patterns are supported")
+    if not args.images.is_dir():
+        raise ReconError(f"{args.images}: not a folder")
+    options = CalibrationOptions(pattern=(cols, rows), square_size=args.square, max_view_rms=args.max_view_rms)
+    exts = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".ppm", ".pgm"}
+    if args.stereo:
+        left = sorted(args.images.glob(args.stereo[0]))
+        right = sorted(args.images.glob(args.stereo[1]))
+        if not left:
+            raise ReconError(f"{args.images}: no image matches {args.stereo[0]!r}")
+    else:
+        left, right = sorted(p for p in args.images.iterdir() if p.suffix.lower() in exts), None
+    calib = calibrate(left, right, options)
+    out = args.output
+    out.mkdir(parents=True, exist_ok=True)
+    write_calibration(out / "calibration.json", calib)
+    write_calibration(out / "calibration.yml", calib)
+    first = next(p for p in left if p.name in calib.views)
+    picture = corners_picture(first, options.pattern)
+    if picture is not None:
+        _write_png(out / "corners.png", picture)
+    print(f"views used {len(calib.views)}, dropped {len(calib.dropped)}"
+          + "".join(f"\n  {name}: {why}" for name, why in calib.dropped.items()))
+    print(f"left: RMS {calib.left.rms:.3f} px, fx {calib.left.K[0][0]:.1f} fy {calib.left.K[1][1]:.1f}")
+    if calib.right is not None:
+        rect = rectification(calib)
+        i = [p.name for p in left].index(first.name)
+        pair = rectify_pair(rect, cv2.imread(str(left[i])), cv2.imread(str(right[i])))
+        _write_png(out / "rectified.png", lines_picture(*pair))
+        print(f"right: RMS {calib.right.rms:.3f} px; stereo RMS {calib.rms:.3f} px; baseline {calib.baseline:.5g}")
+    print(f"wrote {out / 'calibration.json'}")
+    return 0
+
+
+def _cmd_stereo(args) -> int:
+    from recon.stereo.calibrate import Calibration
+    from recon.stereo.disparity import DisparityOptions
+    from recon.stereo.workflow import StereoOptions, run_pair, run_sequence
+
+    calib = Calibration.from_file(args.calib) if args.calib else None
+    if calib is not None and calib.right is None:
+        raise ReconError(f"{args.calib}: a mono calibration; run `recon calibrate --stereo` for a rig")
+    options = StereoOptions(
+        DisparityOptions(method=args.method, num_disparities=args.num_disparities,
+                         min_disparity=args.min_disparity, block_size=args.block_size, fill=not args.no_fill),
+        focal=args.focal, baseline=args.baseline, doffs=args.doffs, cx=args.cx, cy=args.cy)
+    if args.sequence:
+        if args.left or args.right:
+            raise ReconError("give either LEFT RIGHT or --sequence LEFT_DIR RIGHT_DIR, not both")
+        summary = run_sequence(*args.sequence, args.output, options, calib, args.voxel)
+        print(f"{summary['frames']} frames merged into {args.output / 'merged.ply'} ({summary['points']} points)")
+        return 0
+    if not (args.left and args.right):
+        raise ReconError("recon stereo needs LEFT and RIGHT images (or --sequence LEFT_DIR RIGHT_DIR)")
+    record = run_pair(args.left, args.right, args.output, options, calib)
+    print(f"disparity {args.output / 'disparity.pfm'}: {100 * record['consistent_fraction']:.1f} % consistent, "
+          f"{record['disparity_s']:.2f} s ({record['disparity_s_per_megapixel']:.2f} s/MP)")
+    if "points" in record:
+        print(f"depth and cloud: {record['points']} points in {args.output / 'cloud.ply'}")
+    return 0
 
 
 def _options_from_args(args):
@@ -305,6 +416,10 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_run(args, "sfm")
         if args.command == "info":
             return _cmd_info(args)
+        if args.command == "calibrate":
+            return _cmd_calibrate(args)
+        if args.command == "stereo":
+            return _cmd_stereo(args)
         if args.command == "eval" and args.what == "poses":
             return _cmd_eval_poses(args)
         if args.command == "eval" and args.what == "cloud":

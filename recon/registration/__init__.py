@@ -49,8 +49,10 @@ def coarse_sim3(src: np.ndarray, dst: np.ndarray, voxel: float | None = None, se
 
 
 def icp_sim3(src: np.ndarray, dst: np.ndarray, init: np.ndarray, voxel: float | None = None,
-             with_scale: bool = True) -> np.ndarray:
-    """Refine ``init`` by point-to-point ICP (with scale) at shrinking distances, then point-to-plane."""
+             with_scale: bool = True, max_distance: float | None = None) -> np.ndarray:
+    """Refine ``init`` by point-to-point ICP (with scale unless ``with_scale`` is False) with the
+    correspondence distance halving from ``max_distance`` (default 8 voxels) to 2 voxels, then
+    point-to-plane ICP. ``voxel`` (down-sampling) defaults to 1/100 of the target's spread."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -58,15 +60,44 @@ def icp_sim3(src: np.ndarray, dst: np.ndarray, init: np.ndarray, voxel: float | 
     voxel = voxel or r_dst / 100
     a, b = _o3d_cloud(src, voxel), _o3d_cloud(dst, voxel)
     T = np.asarray(init, np.float64)
-    for factor in (8, 4, 2):
-        T = reg.registration_icp(a, b, factor * voxel, T, reg.TransformationEstimationPointToPoint(with_scale),
+    distance = max(max_distance or 8 * voxel, 2 * voxel)
+    while True:
+        T = reg.registration_icp(a, b, distance, T, reg.TransformationEstimationPointToPoint(with_scale),
                                  reg.ICPConvergenceCriteria(max_iteration=50)).transformation
+        if distance <= 2 * voxel:
+            break
+        distance = max(distance / 2, 2 * voxel)
     # Point-to-plane is rigid: apply it after the scaled transform.
     a_scaled = o3d.geometry.PointCloud(a).transform(T)
     a_scaled.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
     fine = reg.registration_icp(a_scaled, b, 1.5 * voxel, np.eye(4), reg.TransformationEstimationPointToPlane(),
                                 reg.ICPConvergenceCriteria(max_iteration=50)).transformation
     return np.asarray(fine) @ np.asarray(T)
+
+
+def icp_colored(src: np.ndarray, src_colors: np.ndarray, dst: np.ndarray, dst_colors: np.ndarray,
+                init: np.ndarray, voxels=(0.04, 0.02, 0.01)) -> np.ndarray:
+    """Rigid refinement of ``init`` by coloured ICP (Park et al. 2017) at decreasing ``voxels``: the
+    photometric term pins down sliding along planes, where geometric ICP is weakly constrained.
+    Colours are uint8 RGB per point."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+
+    def cloud(points, colors, voxel):
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+        pc.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64) / 255.0)
+        pc = pc.voxel_down_sample(voxel)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+        return pc
+
+    T = np.asarray(init, np.float64)
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=50)
+    for voxel in voxels:
+        a, b = cloud(src, src_colors, voxel), cloud(dst, dst_colors, voxel)
+        T = reg.registration_colored_icp(a, b, 1.5 * voxel, T, reg.TransformationEstimationForColoredICP(),
+                                         criteria).transformation
+    return np.asarray(T)
 
 
 def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:

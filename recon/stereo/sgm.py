@@ -1,0 +1,128 @@
+"""Census-transform matching cost with semi-global aggregation (Hirschmüller 2008), in NumPy.
+
+For rectified pairs: a left pixel (x, y) matches the right pixel (x − d, y), d in [0, num_disparities).
+The census cost (Hamming distance of 7×9 census descriptors) is insensitive to exposure and gain
+differences between the cameras; eight aggregation paths with penalties P1 (|Δd| = 1) and P2 (larger
+jumps, reduced at intensity edges) regularise it. Outputs are float32 disparities (px) with sub-pixel
+parabola refinement; pixels that fail the uniqueness test are ``inf``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+CENSUS_WINDOW = (7, 9)  # rows × columns: 62 comparisons, one uint64 per pixel
+
+
+def census(gray: np.ndarray, window: tuple[int, int] = CENSUS_WINDOW) -> np.ndarray:
+    """uint64 census descriptor per pixel: one bit per window neighbour darker than the centre."""
+    h, w = gray.shape
+    ry, rx = window[0] // 2, window[1] // 2
+    padded = np.pad(gray.astype(np.int16), ((ry, ry), (rx, rx)), mode="edge")
+    out = np.zeros((h, w), np.uint64)
+    bit = np.uint64(1)
+    for dy in range(-ry, ry + 1):
+        for dx in range(-rx, rx + 1):
+            if dy == 0 and dx == 0:
+                continue
+            neighbour = padded[ry + dy: ry + dy + h, rx + dx: rx + dx + w]
+            out |= np.where(neighbour < gray, bit, np.uint64(0))
+            bit <<= np.uint64(1)
+    return out
+
+
+def cost_volume(left: np.ndarray, right: np.ndarray, num_disparities: int) -> np.ndarray:
+    """(H, W, D) uint8 Hamming costs of left census against right census shifted by d."""
+    cl, cr = census(left), census(right)
+    h, w = left.shape
+    bits = CENSUS_WINDOW[0] * CENSUS_WINDOW[1] - 1
+    cost = np.full((h, w, num_disparities), bits, np.uint8)
+    for d in range(num_disparities):
+        cost[:, d:, d] = np.bitwise_count(cl[:, d:] ^ cr[:, : w - d])
+    return cost
+
+
+def _aggregate_path(cost: np.ndarray, gray: np.ndarray, dy: int, dx: int, p1: int, p2: int) -> np.ndarray:
+    """Path costs L_r along direction (dy, dx), scanning columns (dx ≠ 0) or rows (dx = 0)."""
+    h, w, n = cost.shape
+    out = np.empty((h, w, n), np.uint16)
+    if dx == 0:  # vertical paths: scan rows, transpose the problem
+        return _aggregate_path(cost.transpose(1, 0, 2), gray.T, 0, dy, p1, p2).transpose(1, 0, 2)
+    xs = range(w) if dx > 0 else range(w - 1, -1, -1)
+    prev = None
+    g = gray.astype(np.int32)
+    for x in xs:
+        c = cost[:, x, :].astype(np.int32)
+        if prev is None:
+            cur = c
+        else:
+            if dy:  # the previous pixel on a diagonal path is one row up (dy = 1) or down
+                prev = np.roll(prev, dy, axis=0)
+                prev_g = np.roll(g[:, x - dx], dy)
+                start = 0 if dy > 0 else h - 1
+                prev[start] = c[start]  # a path enters the image here
+            else:
+                prev_g = g[:, x - dx]
+            edge = np.abs(g[:, x] - prev_g)
+            p2_eff = np.maximum(p1 + 1, p2 // (1 + edge // 8))[:, None]
+            best = prev.min(axis=1, keepdims=True)
+            up = np.empty_like(prev)
+            up[:, :-1] = prev[:, 1:]
+            up[:, -1] = prev[:, -1] + p2
+            down = np.empty_like(prev)
+            down[:, 1:] = prev[:, :-1]
+            down[:, 0] = prev[:, 0] + p2
+            cur = c + np.minimum(np.minimum(prev, np.minimum(up, down) + p1), best + p2_eff) - best
+        out[:, x, :] = cur
+        prev = cur
+    return out
+
+
+PATHS = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, 1), (1, -1), (-1, -1))
+
+
+def aggregate(cost: np.ndarray, gray: np.ndarray, p1: int = 7, p2: int = 100, paths=PATHS) -> np.ndarray:
+    """Sum of the path costs over ``paths`` (uint32, H×W×D)."""
+    total = np.zeros(cost.shape, np.uint32)
+    for dy, dx in paths:
+        total += _aggregate_path(cost, gray, dy, dx, p1, p2)
+    return total
+
+
+def winner_take_all(volume: np.ndarray, uniqueness: float = 0.05) -> np.ndarray:
+    """Left disparities with parabola sub-pixel refinement; ``inf`` where the best cost is not lower, by
+    at least the fraction ``uniqueness``, than the best cost more than one disparity away."""
+    h, w, n = volume.shape
+    v = volume.astype(np.float32)
+    d = v.argmin(axis=2)
+    rows, cols = np.indices((h, w))
+    best = v[rows, cols, d]
+    masked = v.copy()
+    for k in (-1, 0, 1):
+        masked[rows, cols, np.clip(d + k, 0, n - 1)] = np.inf
+    second = masked.min(axis=2)
+    lo = v[rows, cols, np.clip(d - 1, 0, n - 1)]
+    hi = v[rows, cols, np.clip(d + 1, 0, n - 1)]
+    denom = lo - 2 * best + hi
+    inner = (d > 0) & (d < n - 1) & (denom > 0)
+    offset = np.where(inner, (lo - hi) / (2 * np.where(denom > 0, denom, 1)), 0)
+    disp = d + np.clip(offset, -0.5, 0.5)
+    disp[best >= (1 - uniqueness) * second] = np.inf  # ties too: a flat region has no unique match
+    return disp.astype(np.float32)
+
+
+def right_disparity(volume: np.ndarray) -> np.ndarray:
+    """Right-view disparities from the left volume: for right pixel x, argmin_d S(x + d, d)."""
+    h, w, n = volume.shape
+    shifted = np.full((h, w, n), np.iinfo(np.uint32).max, np.uint32)
+    for d in range(n):
+        shifted[:, : w - d, d] = volume[:, d:, d]
+    return shifted.argmin(axis=2).astype(np.float32)
+
+
+def census_sgm(left_gray: np.ndarray, right_gray: np.ndarray, num_disparities: int, p1: int = 7,
+               p2: int = 100, uniqueness: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """(left disparity with sub-pixel values and inf where not unique, right integer disparity)."""
+    cost = cost_volume(left_gray, right_gray, num_disparities)
+    volume = aggregate(cost, left_gray, p1, p2)
+    return winner_take_all(volume, uniqueness), right_disparity(volume)
