@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def ours(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
@@ -35,7 +34,7 @@ def ours(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
 
 
 def colmap(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
-    from colmap_reference import extract_and_match
+    from recon.check import extract_and_match
 
     db = work / "colmap.db"
     t0 = time.perf_counter()

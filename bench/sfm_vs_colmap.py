@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def images_of(dataset: Path) -> Path:
@@ -52,7 +51,7 @@ def run_recon(images: Path, work: Path, workers: int, overrides: list[str]) -> t
 
 def run_colmap(images: Path, work: Path, workers: int) -> tuple[float, Path | None]:
     import pycolmap
-    from colmap_reference import extract_and_match
+    from recon.check import extract_and_match
 
     db = work / "colmap.db"
     t0 = time.perf_counter()

@@ -1,4 +1,5 @@
-"""The ``recon`` command line. Exit codes: 0 done, 1 failure (one-line reason on stderr), 2 usage error."""
+"""The ``recon`` command line. Exit codes: 0 done, 1 failure (one-line reason on stderr), 2 usage error,
+3 ``check-colmap --strict`` found a disagreement."""
 
 from __future__ import annotations
 
@@ -108,6 +109,20 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--missing", choices=("bad", "skip"), default="bad",
                     help="pixels without an estimate count as errors (bad, default) or are left out (skip)")
     st.add_argument("--json", action="store_true", help="print one JSON object")
+    chk = sub.add_parser(
+        "check-colmap", help="compare a workspace's sparse model with COLMAP's on the same images",
+        description="Run pycolmap's incremental mapper on the workspace's own database (same features and "
+                    "matches) and pycolmap's full CPU pipeline on the same images, and compare each with "
+                    "sparse/0: registered images, points, track length, reprojection error, per-image rotation "
+                    "and centre differences after alignment, relative-pose AUC, time and memory. Writes "
+                    "WORKSPACE/check/colmap.json.")
+    chk.add_argument("workspace", type=Path)
+    chk.add_argument("--gt", type=Path, help="ground-truth cameras (as for `eval poses --gt`): score all sides")
+    chk.add_argument("--only", choices=("same-matches", "full"), help="run one COLMAP side only")
+    chk.add_argument("--strict", action="store_true",
+                     help="exit 3 when a disagreement is flagged (rotation > 1 degree, or a registration difference)")
+    chk.add_argument("--json", action="store_true", help="print the JSON record")
+
     cal = sub.add_parser(
         "calibrate", help="chessboard calibration of a camera or a stereo rig",
         description="Detect chessboard corners (sub-pixel), calibrate (OpenCV), drop views whose RMS "
@@ -145,6 +160,24 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--cy", type=float, help="rectified input: principal point y (px, OpenCV; default centre)")
     st.add_argument("--voxel", type=float, help="sequence: voxel size of the merged cloud")
     return parser
+
+
+def _cmd_check_colmap(args) -> int:
+    from recon.check import SIDES, check_colmap, format_table
+    from recon.config import RunOptions, set_option
+    from recon.pipeline import setup_logging
+    from recon.workspace import Workspace
+
+    ws = Workspace(args.workspace)
+    ws.require()
+    options = RunOptions()
+    for key, value in (ws.read_summary().get("options") or {}).get("features", {}).items():
+        set_option(options, f"features.{key}", value)  # COLMAP's side runs at our processing size
+    sides = (args.only.replace("-", "_"),) if args.only else SIDES
+    log = setup_logging(ws, args.json)
+    record = check_colmap(ws, options, args.gt, sides, log)
+    print(json.dumps(record, indent=2) if args.json else format_table(record, sides))
+    return 3 if args.strict and record["flagged"] else 0
 
 
 def _cmd_calibrate(args) -> int:
@@ -258,6 +291,12 @@ def _cmd_run(args, until: str | None) -> int:
     summary = run_pipeline(ctx, until=until or args.until)
     if not args.quiet:
         _print_info(ws)
+    if options.check_colmap and summary["stages"].get("sfm", {}).get("status") in ("done", "cached"):
+        from recon.check import check_colmap, format_table
+
+        record = check_colmap(ws, options, log=log)
+        if not args.quiet:
+            print(format_table(record))
     log.debug("finished: " + json.dumps({k: v.get("status") for k, v in summary["stages"].items()}))
     return 0
 
@@ -416,6 +455,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_run(args, "sfm")
         if args.command == "info":
             return _cmd_info(args)
+        if args.command == "check-colmap":
+            return _cmd_check_colmap(args)
         if args.command == "calibrate":
             return _cmd_calibrate(args)
         if args.command == "stereo":
