@@ -5,7 +5,9 @@
 A dataset folder holds its images (in ``images/`` or at the top) and optionally ground truth
 (Middlebury ``*_par.txt`` or Strecha ``gt_dense_cameras/``). Prints per dataset and side: images
 registered (largest model), AUC@5 and median rotation error against the ground truth, mean
-reprojection error, wall time, and our time over COLMAP's.
+reprojection error, the median rotation difference from our model, wall time, peak memory, and our
+time over COLMAP's full pipeline. The COLMAP sides are those of ``recon check-colmap``: its mapper on
+our database, and its own pipeline (SIFT at our processing size, exhaustive matching, mapping).
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ import logging
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -34,7 +35,7 @@ def ground_truth(dataset: Path) -> Path | None:
     return None
 
 
-def run_recon(images: Path, work: Path, workers: int, overrides: list[str]) -> tuple[float, Path | None]:
+def run_recon(images: Path, work: Path, workers: int, overrides: list[str]):
     from recon.config import load_options
     from recon.pipeline import Context, run_pipeline
     from recon.workspace import Workspace
@@ -43,44 +44,8 @@ def run_recon(images: Path, work: Path, workers: int, overrides: list[str]) -> t
     options.workers = workers
     ws = Workspace(work / "recon")
     ws.create(images)
-    t0 = time.perf_counter()
     run_pipeline(Context(ws, options, logging.getLogger("bench"), quiet=True), until="sfm")
-    model = ws.root / "sparse" / "0"
-    return time.perf_counter() - t0, model if model.is_dir() else None
-
-
-def run_colmap(images: Path, work: Path, workers: int) -> tuple[float, Path | None]:
-    import pycolmap
-    from recon.check import extract_and_match
-
-    db = work / "colmap.db"
-    t0 = time.perf_counter()
-    extract_and_match(db, images, workers)
-    models = pycolmap.incremental_mapping(str(db), str(images), str(work / "colmap"))
-    seconds = time.perf_counter() - t0
-    if not models:
-        return seconds, None
-    best = max(models, key=lambda k: models[k].num_reg_images())
-    out = work / "colmap_best"
-    out.mkdir()
-    models[best].write_binary(str(out))
-    return seconds, out
-
-
-def describe(model: Path | None, gt: Path | None) -> dict:
-    import pycolmap
-
-    from recon.eval.poses import evaluate_poses, read_colmap_poses, read_gt_poses
-
-    if model is None:
-        return {"registered": 0, "auc5": None, "rot": None, "reproj": None}
-    rec = pycolmap.Reconstruction(str(model))
-    row = {"registered": rec.num_reg_images(), "reproj": rec.compute_mean_reprojection_error(), "auc5": None,
-           "rot": None}
-    if gt is not None:
-        m = evaluate_poses(read_colmap_poses(model), read_gt_poses(gt))
-        row.update(auc5=m["auc5"], rot=m["rot_err_deg_median"])
-    return row
+    return ws, options
 
 
 def fmt(value, spec):
@@ -88,26 +53,32 @@ def fmt(value, spec):
 
 
 def main() -> None:
+    from recon.check import check_colmap
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("datasets", nargs="+", type=Path)
     parser.add_argument("--workers", type=int, default=0)
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="recon option override")
     args = parser.parse_args()
     workers = args.workers or os.cpu_count()
-    print(f"{'dataset':<20} {'side':<7} {'images':>7} {'AUC@5':>6} {'rot° med':>9} {'reproj px':>9} "
-          f"{'wall s':>7} {'ratio':>6}")
+    print(f"{'dataset':<20} {'side':<22} {'images':>7} {'AUC@5':>6} {'rot° med':>9} {'reproj px':>9} "
+          f"{'vs recon rot° med':>17} {'wall s':>7} {'MiB':>6} {'ratio':>6}")
+    names = {"recon": "recon", "same_matches": "COLMAP (our matches)", "full": "COLMAP (own pipeline)"}
     for dataset in args.datasets:
         images, gt = images_of(dataset), ground_truth(dataset)
         n = len([p for p in images.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".tif", ".tiff")])
         with tempfile.TemporaryDirectory() as tmp:
-            t_ours, m_ours = run_recon(images, Path(tmp), workers, args.overrides)
-            ours = describe(m_ours, gt)
-            t_col, m_col = run_colmap(images, Path(tmp), workers)
-            col = describe(m_col, gt)
-        for side, row, t in (("recon", ours, t_ours), ("colmap", col, t_col)):
-            ratio = f"{t_ours / t_col:.2f}" if side == "recon" else ""
-            print(f"{dataset.name:<20} {side:<7} {row['registered']:>3}/{n:<3} {fmt(row['auc5'], '6.1f')} "
-                  f"{fmt(row['rot'], '9.3f')} {fmt(row['reproj'], '9.3f')} {t:>7.1f} {ratio:>6}", flush=True)
+            ws, options = run_recon(images, Path(tmp), workers, args.overrides)
+            record = check_colmap(ws, options, gt)
+        for side in ("recon", "same_matches", "full"):
+            e = record[side]
+            g = e.get("vs_gt", {})
+            c = e.get("comparison", {})
+            ratio = f"{record['full']['time_ratio']:.2f}" if side == "recon" else ""
+            print(f"{dataset.name:<20} {names[side]:<22} {e.get('registered', 0):>3}/{n:<3} {fmt(g.get('auc5'), '6.1f')} "
+                  f"{fmt(g.get('rot_err_deg_median'), '9.3f')} {fmt(e.get('mean_reprojection_error'), '9.3f')} "
+                  f"{fmt(c.get('rotation_deg_median'), '17.3f')} {e['wall_s']:>7.1f} {e['peak_rss_mb']:>6.0f} "
+                  f"{ratio:>6}", flush=True)
 
 
 if __name__ == "__main__":

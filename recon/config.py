@@ -112,18 +112,36 @@ class SfmOptions:
 
 @dataclass
 class DenseOptions:
-    """Dense depth maps (not built yet)."""
+    """Depth maps by multi-view plane sweep (recon.mvs.planesweep)."""
 
     method: str = "planesweep"
-    max_image_size: int = 1600
+    max_image_size: int = 1600   # undistorted images: longest side in pixels
+    num_sources: int = 4         # source views per reference
+    window: int = 7              # NCC window (px)
+    pixels_per_depth: float = 1.0
+    max_depths: int = 192
+    min_ncc: float = 0.4
+
+
+@dataclass
+class FusionOptions:
+    """Geometric consistency and fusion (recon.mvs.fusion)."""
+
+    min_consistent: int = 2
+    max_depth_error: float = 0.01
+    max_reproj_error: float = 1.0
+    voxel_size: float = 0.0      # model units; 0 keeps every fused point
 
 
 @dataclass
 class MeshOptions:
-    """Meshing (not built yet)."""
+    """Meshing of the fused cloud (recon.mesh)."""
 
-    method: str = "poisson"
+    method: str = "poisson"      # poisson | tsdf
     poisson_depth: int = 9
+    trim_distance: float = 2.0   # poisson: drop vertices farther than this many octree cells from the cloud
+    trim_quantile: float = 0.0   # poisson: also drop vertices of the lowest density quantile
+    tsdf_voxel: float = 0.0      # tsdf: voxel size in model units (0: 1/256 of the cloud's extent)
 
 
 @dataclass
@@ -139,6 +157,7 @@ class RunOptions:
     geometry: GeometryOptions = field(default_factory=GeometryOptions)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     dense: DenseOptions = field(default_factory=DenseOptions)
+    fusion: FusionOptions = field(default_factory=FusionOptions)
     mesh: MeshOptions = field(default_factory=MeshOptions)
 
     def section(self, name: str):

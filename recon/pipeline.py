@@ -61,8 +61,9 @@ def _clear_nothing(_ws: Workspace) -> None:
 
 
 def _stages() -> list[Stage]:
-    from recon import ingest
+    from recon import ingest, mesh
     from recon.features import extract, match, pairs, verify
+    from recon.mvs import stage as mvs
     from recon.sfm import stage as sfm
 
     return [
@@ -72,10 +73,10 @@ def _stages() -> list[Stage]:
         Stage("matches", "matches", match.run, match.clear),
         Stage("geometry", "geometry", verify.run, verify.clear),
         Stage("sfm", "sfm", sfm.run, sfm.clear),
-        Stage("dense", "dense", None, _clear_nothing, issue="#7 dense reconstruction"),
-        Stage("fusion", "dense", None, _clear_nothing, issue="#7 dense reconstruction"),
-        Stage("mesh", "mesh", None, _clear_nothing, issue="#7 meshing"),
-        Stage("export", None, None, _clear_nothing, issue="#7 exports"),
+        Stage("dense", "dense", mvs.run, mvs.clear),
+        Stage("fusion", "fusion", mvs.run_fusion, mvs.clear_fusion),
+        Stage("mesh", "mesh", mesh.run, mesh.clear),
+        Stage("export", None, mesh.run_export, mesh.clear_exports),
         Stage("report", None, None, _clear_nothing, issue="#9 report"),
     ]
 

@@ -41,11 +41,12 @@ def summary(ws_dir: Path) -> dict:
 
 def test_rerun_skips_finished_stages(tmp_path):
     imgs = copy_images(SAMPLE, tmp_path / "imgs", SAMPLE_FIVE)
-    run_recon(imgs, tmp_path / "ws", workers=1, until=None)
+    small = ["dense.max_image_size=240"]  # the dense stages at thumbnail size: this test is about caching
+    run_recon(imgs, tmp_path / "ws", workers=1, until=None, overrides=small)
     first = summary(tmp_path / "ws")
-    run_recon(imgs, tmp_path / "ws", workers=1, until=None)
+    run_recon(imgs, tmp_path / "ws", workers=1, until=None, overrides=small)
     second = summary(tmp_path / "ws")
-    for stage in ("ingest", "features", "pairs", "matches", "geometry", "sfm"):
+    for stage in ("ingest", "features", "pairs", "matches", "geometry", "sfm", "dense", "fusion", "mesh", "export"):
         assert first[stage]["status"] == "done"
         assert second[stage]["status"] == "cached"
     assert second["dense"]["status"] == "not_available"
@@ -157,13 +158,16 @@ def test_cli_exit_codes_and_messages(tmp_path):
 
 def test_info_lists_every_stage(tmp_path):
     imgs = copy_images(SAMPLE, tmp_path / "imgs", SAMPLE_FIVE)
-    result = _recon("run", str(imgs), "-o", str(tmp_path / "ws"), "--workers", "1", "--quiet")
+    result = _recon("run", str(imgs), "-o", str(tmp_path / "ws"), "--workers", "1", "--quiet",
+                    "--set", "dense.max_image_size=240")
     assert result.returncode == 0, result.stderr
     info = _recon("info", str(tmp_path / "ws"), "--json")
     rows = {r["stage"]: r for r in json.loads(info.stdout)}
     assert rows["geometry"]["status"] == "done" and rows["features"]["counts"]["images"] == 5
     assert rows["sfm"]["status"] == "done" and (tmp_path / "ws" / "sparse" / "0").is_dir()
-    assert rows["dense"]["status"] == "not_available" and rows["report"]["status"] == "not_available"
+    assert rows["dense"]["status"] == "done" and (tmp_path / "ws" / "dense" / "fused.ply").exists()
+    assert rows["export"]["status"] == "done" and (tmp_path / "ws" / "mesh" / "mesh.glb").exists()
+    assert rows["report"]["status"] == "not_available"
     assert (tmp_path / "ws" / "log.txt").read_text().count("[features]") >= 1
 
 

@@ -85,3 +85,29 @@ def read_disparity(path: Path, scale: float | None = None) -> np.ndarray:
     d = d / np.float32(scale or 1.0)
     d[~np.isfinite(d)] = np.inf
     return d
+
+
+def write_colmap_array(path: Path, array: np.ndarray) -> None:
+    """COLMAP's dense map format (depth_maps/*.bin, normal_maps/*.bin): the text header
+    ``width&height&channels&`` then float32 little-endian values, channel by channel, rows top to bottom."""
+    a = np.asarray(array, np.float32)
+    planes = a[None] if a.ndim == 2 else np.moveaxis(a, 2, 0)
+    c, h, w = planes.shape
+    write_bytes(Path(path), f"{w}&{h}&{c}&".encode() + np.ascontiguousarray(planes).astype("<f4").tobytes())
+
+
+def read_colmap_array(path: Path) -> np.ndarray:
+    """A map written by COLMAP or ``write_colmap_array``: H×W, or H×W×C for C > 1."""
+    path = Path(path)
+    data = path.read_bytes()
+    try:
+        fields, offset = [], 0
+        for _ in range(3):
+            end = data.index(b"&", offset)
+            fields.append(int(data[offset:end]))
+            offset = end + 1
+        w, h, c = fields
+        planes = np.frombuffer(data, "<f4", count=w * h * c, offset=offset).reshape(c, h, w)
+    except ValueError as exc:
+        raise ReconError(f"{path}: not a COLMAP dense map ({exc})") from None
+    return planes[0].copy() if c == 1 else np.moveaxis(planes, 0, 2).copy()

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from recon import ReconError
+from recon.geometry.cloud import voxel_down
 from recon.io.atomic import write_bytes, write_json
 from recon.io.maps import write_pfm
 from recon.io.ply import PointCloud, write_ply
@@ -170,17 +171,3 @@ def run_sequence(left_dir: Path, right_dir: Path, out: Path, options: StereoOpti
                                     "frames": [{"left": f["left"], "T": p.tolist()} for f, p in zip(frames, poses)]})
     return {"frames": len(frames), "points": len(cloud)}
 
-
-def voxel_down(cloud: PointCloud, voxel: float) -> PointCloud:
-    """One point per voxel (the mean position and colour)."""
-    keys = np.floor(cloud.points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
-
-    def mean(values):
-        out = np.zeros((len(counts), values.shape[1]))
-        np.add.at(out, inverse, values)
-        return out / counts[:, None]
-
-    colours = mean(cloud.colors.astype(float)).round().astype(np.uint8) if cloud.colors is not None else None
-    return PointCloud(mean(cloud.points), colours)

@@ -1,0 +1,122 @@
+"""Multi-view plane sweep with NCC, semi-global smoothing of the cost volume, sub-pixel depth.
+
+For a reference view and its sources, fronto-parallel planes are swept at depths uniform in inverse
+depth across the view's depth range. Each source is warped onto the reference by the plane's
+homography (OpenCV), compared by normalised cross-correlation over a window computed with box
+filters (cost independent of the window size), and the best ``best_k`` sources are averaged per
+pixel (robust to occlusion in the others). The cost volume is smoothed by semi-global aggregation
+(``recon.stereo.sgm``) and the depth taken at the minimum with parabola refinement; pixels without
+texture, with a weak best NCC or an ambiguous minimum get no depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from recon.stereo.sgm import aggregate, winner_take_all
+
+COST_LEVELS = 63  # quantised cost: (1 − NCC) / 2 × COST_LEVELS
+
+
+@dataclass
+class PlaneSweepOptions:
+    pixels_per_depth: float = 1.0  # plane spacing: at most this displacement (px) in any source ...
+    max_depths: int = 192          # ... with at most this many planes
+    window: int = 7            # NCC window (px, odd)
+    best_k: int = 2            # sources averaged per pixel and plane
+    p1: int = 2                # SGM penalties in quantised cost units
+    p2: int = 24
+    min_ncc: float = 0.4       # of the chosen depth, averaged over the best_k sources
+    uniqueness: float = 0.02
+    min_texture: float = 1.5   # grey-level std over the window
+
+
+def _opencv_K(K: np.ndarray) -> np.ndarray:
+    """COLMAP pixel convention (centres at +0.5) → OpenCV's (centres at integers)."""
+    K = np.array(K, np.float64)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
+def plane_homography(K_ref, K_src, R_rel, t_rel, depth: float) -> np.ndarray:
+    """Reference pixel → source pixel for the plane z = depth of the reference camera, where
+    X_src = R_rel X_ref + t_rel: H = K_src (R_rel + t_rel nᵀ / depth) K_ref⁻¹, n = (0, 0, 1)."""
+    n = np.array([0.0, 0.0, 1.0])
+    return K_src @ (R_rel + np.outer(t_rel, n) / depth) @ np.linalg.inv(K_ref)
+
+
+def num_planes(K_ref, w: int, h: int, sources, depth_range, options: PlaneSweepOptions) -> int:
+    """Planes needed so that consecutive planes move a reference pixel by at most
+    ``pixels_per_depth`` in every source (checked at the corners and the centre)."""
+    near, far = depth_range
+    pix = np.array([[0.5, 0.5, 1], [w - 0.5, 0.5, 1], [0.5, h - 0.5, 1], [w - 0.5, h - 0.5, 1], [w / 2, h / 2, 1]])
+    rays = (np.linalg.inv(K_ref) @ pix.T).T
+    largest = 0.0
+    for _, K_src, R_rel, t_rel in sources:
+        ends = []
+        for z in (near, far):
+            X = (rays * z) @ R_rel.T + t_rel
+            q = X @ np.asarray(K_src).T
+            ends.append(q[:, :2] / q[:, 2:3])
+        largest = max(largest, float(np.linalg.norm(ends[0] - ends[1], axis=1).max()))
+    return int(np.clip(np.ceil(largest / options.pixels_per_depth) + 1, 16, options.max_depths))
+
+
+def _box(img: np.ndarray, window: int) -> np.ndarray:
+    return cv2.boxFilter(img, -1, (window, window), borderType=cv2.BORDER_REFLECT)
+
+
+def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, sources: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                depth_range: tuple[float, float], options: PlaneSweepOptions) -> tuple[np.ndarray, np.ndarray]:
+    """(depth H×W float32 with inf where unknown, NCC of the chosen depth H×W float32).
+
+    ``ref``: grey float32 image; ``sources``: (grey float32 image, K_src, R_rel, t_rel) with
+    X_src = R_rel X_ref + t_rel; K in COLMAP's pixel convention.
+    """
+    h, w = ref.shape
+    win, k = options.window, min(options.best_k, len(sources))
+    near, far = depth_range
+    n = num_planes(K_ref, w, h, sources, depth_range, options)
+    inv = np.linspace(1.0 / near, 1.0 / far, n)
+    Kr = _opencv_K(K_ref)
+    mean_r = _box(ref, win)
+    var_r = _box(ref * ref, win) - mean_r * mean_r
+    std_r = np.sqrt(np.maximum(var_r, 0))
+    volume = np.empty((h, w, n), np.uint8)
+    costs = np.empty((len(sources), h, w), np.float32)
+    grid = np.stack([*np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), np.ones((h, w))])
+    margin = win // 2
+    for d, inverse_depth in enumerate(inv):
+        for s, (img, K_src, R_rel, t_rel) in enumerate(sources):
+            H = plane_homography(Kr, _opencv_K(K_src), R_rel, t_rel, 1.0 / inverse_depth)
+            warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            # where the source sees the pixel (box filters spread NaN, so the mask is computed apart)
+            q = np.tensordot(H, grid, axes=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                x, y = q[0] / q[2], q[1] / q[2]
+            inside = (q[2] > 0) & (x >= margin) & (x <= img.shape[1] - 1 - margin) & \
+                (y >= margin) & (y <= img.shape[0] - 1 - margin)
+            mean_s = _box(warped, win)
+            cov = _box(warped * ref, win) - mean_s * mean_r
+            var_s = _box(warped * warped, win) - mean_s * mean_s
+            ncc = cov / (std_r * np.sqrt(np.maximum(var_s, 0)) + 1e-3)
+            costs[s] = np.where(inside, (1 - np.clip(ncc, -1, 1)) * 0.5, 1.0)
+        best = np.partition(costs, k - 1, axis=0)[:k].mean(axis=0) if k < len(sources) else costs.mean(axis=0)
+        volume[:, :, d] = np.round(best * COST_LEVELS).astype(np.uint8)
+    guide = np.clip(ref, 0, 255).astype(np.uint8)
+    smoothed = aggregate(volume, guide, options.p1, options.p2, paths=((0, 1), (0, -1), (1, 0), (-1, 0)))
+    index = winner_take_all(smoothed, options.uniqueness)
+    valid = np.isfinite(index) & (std_r > options.min_texture)
+    i0 = np.clip(np.nan_to_num(np.round(index), posinf=0).astype(int), 0, n - 1)
+    raw = np.take_along_axis(volume, i0[:, :, None], 2)[:, :, 0].astype(np.float32) / COST_LEVELS
+    ncc = 1 - 2 * raw
+    valid &= ncc >= options.min_ncc
+    step = inv[1] - inv[0] if n > 1 else 0.0
+    inverse = inv[0] + np.where(valid, index, 0) * step
+    depth = np.where(valid & (inverse > 0), 1.0 / np.where(inverse > 0, inverse, 1), np.inf)
+    return depth.astype(np.float32), np.where(valid, ncc, 0).astype(np.float32)

@@ -1,0 +1,122 @@
+"""Dense views from a sparse model: undistortion to PINHOLE at the dense processing size, source-view
+selection and depth ranges from the sparse points."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from recon import ReconError
+from recon.camera.projection import project, to_unified
+
+
+@dataclass
+class DenseView:
+    name: str
+    K: np.ndarray          # PINHOLE intrinsics of the undistorted, resized image (COLMAP convention)
+    R: np.ndarray          # cam_from_world
+    t: np.ndarray
+    width: int
+    height: int
+    point_ids: np.ndarray  # sparse points the view observes
+    sources: list[int] = field(default_factory=list)  # indices of the selected source views
+    depth_range: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+
+def _scaled_pinhole(camera, max_size: int) -> tuple[np.ndarray, int, int, float]:
+    from recon.camera import model_id
+
+    unified = to_unified(model_id(camera.model.name), np.asarray(camera.params))
+    scale = min(1.0, max_size / max(camera.width, camera.height)) if max_size else 1.0
+    w, h = int(round(camera.width * scale)), int(round(camera.height * scale))
+    sx, sy = w / camera.width, h / camera.height
+    K = np.array([[unified[0] * sx, 0, unified[2] * sx], [0, unified[1] * sy, unified[3] * sy], [0, 0, 1]])
+    return K, w, h, unified
+
+
+def undistort_maps(camera, max_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """(map_x, map_y, K, width, height): for cv2.remap from the original image to a PINHOLE image with
+    the same focal lengths and principal point, scaled so the longer side is at most ``max_size``."""
+    K, w, h, unified = _scaled_pinhole(camera, max_size)
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)], axis=1)
+    pix = project(rays, unified) - 0.5  # COLMAP → OpenCV pixel convention for remap
+    return (pix[:, 0].reshape(h, w).astype(np.float32), pix[:, 1].reshape(h, w).astype(np.float32), K, w, h)
+
+
+def load_views(rec, images_dir: Path, out_dir: Path, max_size: int) -> tuple[list[DenseView], dict[int, np.ndarray]]:
+    """Undistort every registered image of ``rec`` (pycolmap.Reconstruction) into ``out_dir``/NAME.png;
+    returns the views (sorted by name) and the sparse points (id → xyz)."""
+    maps = {}
+    views = []
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for image in sorted(rec.images.values(), key=lambda im: im.name):
+        if not image.has_pose:
+            continue
+        cam = rec.cameras[image.camera_id]
+        if image.camera_id not in maps:
+            maps[image.camera_id] = undistort_maps(cam, max_size)
+        mx, my, K, w, h = maps[image.camera_id]
+        target = out_dir / (Path(image.name).stem + ".png")
+        if not target.exists():
+            src = cv2.imread(str(images_dir / image.name), cv2.IMREAD_COLOR)
+            if src is None:
+                raise ReconError(f"{images_dir / image.name}: cannot be read for the dense stage")
+            if src.shape[1] != cam.width or src.shape[0] != cam.height:
+                raise ReconError(f"{image.name}: {src.shape[1]}x{src.shape[0]} px on disk but "
+                                 f"{cam.width}x{cam.height} in the sparse model")
+            from recon.io.atomic import write_bytes
+
+            ok, data = cv2.imencode(".png", cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+            write_bytes(target, data.tobytes())
+        pose = image.cam_from_world()
+        ids = np.array([p.point3D_id for p in image.points2D if p.has_point3D()], np.int64)
+        views.append(DenseView(image.name, K, pose.rotation.matrix(), np.asarray(pose.translation), w, h, ids))
+    points = {pid: np.asarray(p.xyz) for pid, p in rec.points3D.items()}
+    return views, points
+
+
+def _angle_weight(angle_deg: np.ndarray, lo: float = 5.0, hi: float = 30.0) -> np.ndarray:
+    """1 inside [lo, hi] degrees, falling off quadratically outside."""
+    return np.where(angle_deg < lo, (angle_deg / lo) ** 2, np.where(angle_deg > hi, (hi / angle_deg) ** 2, 1.0))
+
+
+def select_sources(views: list[DenseView], points: dict[int, np.ndarray], num_sources: int = 5,
+                   margin: float = 0.2) -> None:
+    """Fill each view's ``sources`` (ranked by the triangulation-angle-weighted count of shared sparse
+    points, penalised by a scale ratio far from 1) and ``depth_range`` (1st–99th percentile of its
+    sparse points' depths, widened by ``margin``)."""
+    sets = [set(v.point_ids.tolist()) for v in views]
+    for r, ref in enumerate(views):
+        ids = np.array(sorted(sets[r]))
+        if len(ids) == 0:
+            continue
+        X = np.stack([points[i] for i in ids])
+        depth = (X @ ref.R.T + ref.t)[:, 2]
+        depth = depth[depth > 0]
+        if len(depth) == 0:
+            continue
+        lo, hi = np.percentile(depth, 1), np.percentile(depth, 99)
+        ref.depth_range = (lo * (1 - margin), hi * (1 + margin))
+        scores = []
+        for s, src in enumerate(views):
+            if s == r:
+                continue
+            shared = np.array(sorted(sets[r] & sets[s]))
+            if len(shared) < 10:
+                continue
+            Xs = np.stack([points[i] for i in shared])
+            a, b = Xs - ref.center, Xs - src.center
+            cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+            angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+            ratio = np.median(np.linalg.norm(b, axis=1) / np.linalg.norm(a, axis=1))
+            scale_penalty = min(ratio, 1 / ratio) ** 2
+            scores.append((float(_angle_weight(angle).sum() * scale_penalty), s))
+        ref.sources = [s for _, s in sorted(scores, reverse=True)[:num_sources]]

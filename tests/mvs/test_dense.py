@@ -1,0 +1,135 @@
+"""Dense reconstruction on synthetic scenes with exact ground truth, and the dense file formats."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import cv2
+import numpy as np
+import pytest
+
+from recon.cli import main
+from recon.io.maps import read_colmap_array, read_pfm, write_colmap_array
+from recon.io.ply import PointCloud, read_mesh, read_point_cloud, write_mesh, write_ply
+from tests.conftest import run_recon
+
+
+def test_colmap_depth_map_format_round_trips_and_pycolmap_reads_it(tmp_path):
+    import pycolmap
+
+    depth = np.random.default_rng(0).random((7, 5)).astype(np.float32)
+    write_colmap_array(tmp_path / "d.bin", depth)
+    assert np.array_equal(read_colmap_array(tmp_path / "d.bin"), depth)
+    theirs = pycolmap.DepthMap()
+    theirs.read(str(tmp_path / "d.bin"))
+    assert np.allclose(theirs.to_array(), depth)
+    normals = np.random.default_rng(1).random((4, 6, 3)).astype(np.float32)
+    write_colmap_array(tmp_path / "n.bin", normals)
+    assert np.array_equal(read_colmap_array(tmp_path / "n.bin"), normals)
+
+
+def test_ply_obj_glb_round_trip(tmp_path):
+    import trimesh
+
+    box = trimesh.creation.box()
+    colors = np.tile([[200, 30, 40, 255]], (len(box.vertices), 1)).astype(np.uint8)
+    for suffix in ("ply", "obj", "glb"):
+        write_mesh(tmp_path / f"m.{suffix}", box.vertices, box.faces, colors)
+        back = read_mesh(tmp_path / f"m.{suffix}")
+        assert len(back.faces) == len(box.faces)
+        assert np.allclose(np.sort(back.vertices, axis=0), np.sort(box.vertices, axis=0), atol=1e-6)
+    glb = trimesh.load(tmp_path / "m.glb", force="mesh")
+    assert np.asarray(glb.visual.vertex_colors)[0, :3].tolist() == [200, 30, 40]
+    cloud = PointCloud(np.random.default_rng(0).random((50, 3)), np.full((50, 3), 7, np.uint8),
+                       np.tile([0, 0, 1.0], (50, 1)), {"views": np.arange(50, dtype=np.float32)})
+    write_ply(tmp_path / "c.ply", cloud)
+    back = read_point_cloud(tmp_path / "c.ply")
+    assert np.allclose(back.points, cloud.points, atol=1e-6) and (back.colors == 7).all()
+
+
+def test_plane_sweep_depth_with_true_cameras(synthetic_scene):
+    """Per view, at least 80 % of the textured pixels with ground truth are within 1 % of the true depth."""
+    from datasets.synthetic import load_views
+    from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
+
+    scene = synthetic_scene("object", 8)
+    views = load_views(scene)
+    gray = {v.name: cv2.imread(str(scene / "images" / v.name), cv2.IMREAD_GRAYSCALE).astype(np.float32) for v in views}
+    for r in (2, 5):
+        ref = views[r]
+        sources = []
+        for s in (r - 2, r - 1, r + 1, r + 2):
+            src = views[s]
+            R_rel = src.R @ ref.R.T
+            sources.append((gray[src.name], src.K, R_rel, src.t - R_rel @ ref.t))
+        gt = read_pfm(scene / "gt" / "depth" / (ref.name[:-4] + ".pfm"))
+        finite = gt[np.isfinite(gt)]
+        depth, ncc = plane_sweep(gray[ref.name], ref.K, sources, (0.8 * finite.min(), 1.2 * finite.max()),
+                                 PlaneSweepOptions())
+        std = np.sqrt(np.maximum(cv2.blur(gray[ref.name] ** 2, (7, 7)) - cv2.blur(gray[ref.name], (7, 7)) ** 2, 0))
+        textured = np.isfinite(gt) & (std > 1.5)
+        with np.errstate(invalid="ignore"):  # inf − inf on the sky
+            good = textured & np.isfinite(depth) & (np.abs(depth - gt) < 0.01 * gt)
+        assert good.sum() / textured.sum() >= 0.8, (ref.name, good.sum() / textured.sum())
+        assert (ncc[np.isfinite(depth)] >= 0.4).all()
+
+
+@pytest.fixture(scope="module")
+def dense_run(synthetic_scene, tmp_path_factory):
+    """The whole pipeline on 8 views of the synthetic object (our own SfM poses)."""
+    scene = synthetic_scene("object", 8)
+    ws = run_recon(scene / "images", tmp_path_factory.mktemp("dense") / "ws", until="export",
+                   overrides=["dense.max_image_size=640"])
+    return scene, ws
+
+
+def _score(ws, scene, cloud_path, capsys) -> dict:
+    extent = json.loads((scene / "scene.json").read_text())["extent_m"]
+    assert main(["eval", "cloud", str(cloud_path), "--gt", str(scene / "gt" / "points.ply"), "--align", "icp",
+                 "--cameras", str(ws.root), "--gt-cameras", str(scene / "gt" / "sparse"),
+                 "--tolerances", f"{0.005 * extent}", "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_fused_cloud_and_mesh_against_the_ground_truth(dense_run, tmp_path, capsys):
+    import trimesh
+
+    scene, ws = dense_run
+    summary = json.loads((ws.root / "summary.json").read_text())["stages"]
+    assert summary["dense"]["counts"]["depth_maps"] == 8
+    fused = _score(ws, scene, ws.root / "dense" / "fused.ply", capsys)
+    assert fused["f1"][0] >= 0.8, fused
+    mesh = trimesh.load(ws.root / "mesh" / "mesh.ply", force="mesh")
+    samples, _ = trimesh.sample.sample_surface(mesh, 300_000, seed=0)
+    write_ply(tmp_path / "mesh_points.ply", PointCloud(np.asarray(samples)))
+    meshed = _score(ws, scene, tmp_path / "mesh_points.ply", capsys)
+    assert meshed["f1"][0] >= 0.75, meshed
+    cloud = read_point_cloud(ws.root / "dense" / "fused.ply")
+    assert cloud.colors is not None and "views" in open(ws.root / "dense" / "fused.ply", "rb").read(400).decode("latin1")
+
+
+def test_exports_load(dense_run):
+    import trimesh
+
+    _, ws = dense_run
+    for suffix in ("glb", "obj", "ply"):
+        mesh = trimesh.load(ws.root / "mesh" / f"mesh.{suffix}", force="mesh")
+        assert len(mesh.faces) > 1000
+    closed = trimesh.load(ws.root / "mesh" / "mesh_closed.ply", force="mesh")
+    assert len(closed.faces) >= len(trimesh.load(ws.root / "mesh" / "mesh.ply", force="mesh").faces)
+
+
+def test_dense_resumes_per_view(dense_run, tmp_path):
+    """A depth map already on disk is not recomputed (a killed dense stage resumes per view)."""
+    from recon.config import load_options
+    from recon.mvs import stage
+    from recon.pipeline import Context
+
+    _, ws = dense_run
+    maps = sorted((ws.root / "dense" / "stereo" / "depth_maps").glob("*.bin"))
+    stamps = {p: p.stat().st_mtime_ns for p in maps}
+    options = load_options("default", ["dense.max_image_size=640"])
+    options.workers = 1
+    stage.run(Context(ws, options, logging.getLogger("test"), quiet=True))
+    assert {p: p.stat().st_mtime_ns for p in maps} == stamps
