@@ -109,6 +109,21 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--missing", choices=("bad", "skip"), default="bad",
                     help="pixels without an estimate count as errors (bad, default) or are left out (skip)")
     st.add_argument("--json", action="store_true", help="print one JSON object")
+    rep = sub.add_parser("report", help="(re)write WORKSPACE/report.html",
+                         description="A self-contained HTML page of the run: timings, images, keypoints, match "
+                                     "graph, sparse model, COLMAP comparison, depth maps, cloud, mesh, evaluation "
+                                     "and an interactive 3D view; no network needed to open it.")
+    rep.add_argument("workspace", type=Path)
+    rep.add_argument("--gt", type=Path, help="ground-truth cameras to evaluate the poses against")
+
+    view = sub.add_parser("view", help="look at a workspace's model in a window, or render it to a PNG",
+                          description="Open a pyvista window on the sparse model, the fused cloud or the mesh, "
+                                      "with the cameras; --screenshot renders offscreen instead.")
+    view.add_argument("workspace", type=Path)
+    view.add_argument("--what", choices=("sparse", "dense", "mesh"), default=None,
+                      help="default: the mesh if there is one, else the fused cloud, else the sparse model")
+    view.add_argument("--screenshot", type=Path, metavar="FILE.png", help="render offscreen into this file")
+
     chk = sub.add_parser(
         "check-colmap", help="compare a workspace's sparse model with COLMAP's on the same images",
         description="Run pycolmap's incremental mapper on the workspace's own database (same features and "
@@ -160,6 +175,28 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--cy", type=float, help="rectified input: principal point y (px, OpenCV; default centre)")
     st.add_argument("--voxel", type=float, help="sequence: voxel size of the merged cloud")
     return parser
+
+
+def _cmd_report(args) -> int:
+    from recon.report import build_report
+    from recon.workspace import Workspace
+
+    ws = Workspace(args.workspace)
+    ws.require()
+    print(f"wrote {build_report(ws, args.gt)}")
+    return 0
+
+
+def _cmd_view(args) -> int:
+    from recon.report.view import show
+    from recon.workspace import Workspace
+
+    ws = Workspace(args.workspace)
+    ws.require()
+    what = show(ws, args.what, args.screenshot)
+    if args.screenshot:
+        print(f"rendered the {what} into {args.screenshot}")
+    return 0
 
 
 def _cmd_check_colmap(args) -> int:
@@ -297,6 +334,10 @@ def _cmd_run(args, until: str | None) -> int:
         record = check_colmap(ws, options, log=log)
         if not args.quiet:
             print(format_table(record))
+        if summary["stages"].get("report", {}).get("status") in ("done", "cached"):
+            from recon.report import build_report
+
+            build_report(ws)  # with the comparison
     log.debug("finished: " + json.dumps({k: v.get("status") for k, v in summary["stages"].items()}))
     return 0
 
@@ -309,8 +350,6 @@ def _print_info(ws) -> None:
     print(f"{'stage':<10} {'status':<14} {'wall s':>8} {'peak MiB':>9}  counts")
     for r in rows:
         counts = ", ".join(f"{k}={v}" for k, v in r["counts"].items() if isinstance(v, (int, float, str)))
-        if r["status"] == "not_available":
-            counts = f"not built yet ({r['issue']})"
         wall = f"{r['wall_s']:.1f}" if r["wall_s"] is not None else "-"
         peak = f"{r['peak_rss_mb']:.0f}" if r["peak_rss_mb"] is not None else "-"
         print(f"{r['stage']:<10} {r['status']:<14} {wall:>8} {peak:>9}  {counts}")
@@ -455,6 +494,10 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_run(args, "sfm")
         if args.command == "info":
             return _cmd_info(args)
+        if args.command == "report":
+            return _cmd_report(args)
+        if args.command == "view":
+            return _cmd_view(args)
         if args.command == "check-colmap":
             return _cmd_check_colmap(args)
         if args.command == "calibrate":

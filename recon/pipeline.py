@@ -50,18 +50,13 @@ class Context:
 class Stage:
     name: str
     section: str | None  # the options section the stage reads
-    run: Callable[[Context], dict] | None  # None: not built yet
+    run: Callable[[Context], dict]
     clear: Callable[[Workspace], None]
-    issue: str = ""  # where a stage that is not built yet is tracked
     extra_fingerprint: Callable[[Context], object] | None = None
 
 
-def _clear_nothing(_ws: Workspace) -> None:
-    return None
-
-
 def _stages() -> list[Stage]:
-    from recon import ingest, mesh
+    from recon import ingest, mesh, report
     from recon.features import extract, match, pairs, verify
     from recon.mvs import stage as mvs
     from recon.sfm import stage as sfm
@@ -77,7 +72,7 @@ def _stages() -> list[Stage]:
         Stage("fusion", "fusion", mvs.run_fusion, mvs.clear_fusion),
         Stage("mesh", "mesh", mesh.run, mesh.clear),
         Stage("export", None, mesh.run_export, mesh.clear_exports),
-        Stage("report", None, None, _clear_nothing, issue="#9 report"),
+        Stage("report", None, report.run, report.clear),
     ]
 
 
@@ -140,12 +135,6 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
     ws, log = ctx.workspace, ctx.log
     upstream = ""
     for index, stage in enumerate(stages):
-        if stage.run is None:
-            for later in stages[index:]:
-                log.info(f"[{later.name}] not available: not built yet (tracked in issue {later.issue})")
-                summary["stages"][later.name] = {"status": "not_available", "issue": later.issue}
-                state.pop(later.name, None)
-            break
         fp = fingerprint(stage, ctx, upstream)
         record = state.get(stage.name)
         if record and record["fingerprint"] == fp and record["status"] == "done":
@@ -212,7 +201,6 @@ def workspace_info(ws: Workspace) -> list[dict]:
                 "wall_s": entry.get("wall_s"),
                 "peak_rss_mb": entry.get("peak_rss_mb"),
                 "counts": entry.get("counts", {}),
-                "issue": entry.get("issue", ""),
             }
         )
     return rows

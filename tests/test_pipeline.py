@@ -46,10 +46,10 @@ def test_rerun_skips_finished_stages(tmp_path):
     first = summary(tmp_path / "ws")
     run_recon(imgs, tmp_path / "ws", workers=1, until=None, overrides=small)
     second = summary(tmp_path / "ws")
-    for stage in ("ingest", "features", "pairs", "matches", "geometry", "sfm", "dense", "fusion", "mesh", "export"):
+    for stage in ("ingest", "features", "pairs", "matches", "geometry", "sfm", "dense", "fusion", "mesh", "export",
+                  "report"):
         assert first[stage]["status"] == "done"
         assert second[stage]["status"] == "cached"
-    assert second["dense"]["status"] == "not_available"
 
 
 def test_option_change_reruns_that_stage_and_after(tmp_path):
@@ -167,7 +167,7 @@ def test_info_lists_every_stage(tmp_path):
     assert rows["sfm"]["status"] == "done" and (tmp_path / "ws" / "sparse" / "0").is_dir()
     assert rows["dense"]["status"] == "done" and (tmp_path / "ws" / "dense" / "fused.ply").exists()
     assert rows["export"]["status"] == "done" and (tmp_path / "ws" / "mesh" / "mesh.glb").exists()
-    assert rows["report"]["status"] == "not_available"
+    assert rows["report"]["status"] == "done" and (tmp_path / "ws" / "report.html").exists()
     assert (tmp_path / "ws" / "log.txt").read_text().count("[features]") >= 1
 
 

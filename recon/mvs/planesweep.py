@@ -26,7 +26,7 @@ class PlaneSweepOptions:
     pixels_per_depth: float = 1.0  # plane spacing: at most this displacement (px) in any source ...
     max_depths: int = 192          # ... with at most this many planes
     window: int = 7            # NCC window (px, odd)
-    best_k: int = 2            # sources averaged per pixel and plane
+    best_k: int = 2            # best sources averaged per pixel and plane (1 or 2)
     p1: int = 2                # SGM penalties in quantised cost units
     p2: int = 24
     min_ncc: float = 0.4       # of the chosen depth, averaged over the best_k sources
@@ -78,36 +78,41 @@ def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, sources: list[tuple[np.ndarr
     X_src = R_rel X_ref + t_rel; K in COLMAP's pixel convention.
     """
     h, w = ref.shape
+    if options.best_k not in (1, 2):
+        raise ValueError("best_k must be 1 or 2")
     win, k = options.window, min(options.best_k, len(sources))
     near, far = depth_range
     n = num_planes(K_ref, w, h, sources, depth_range, options)
     inv = np.linspace(1.0 / near, 1.0 / far, n)
     Kr = _opencv_K(K_ref)
+    ref = np.asarray(ref, np.float32)
     mean_r = _box(ref, win)
-    var_r = _box(ref * ref, win) - mean_r * mean_r
-    std_r = np.sqrt(np.maximum(var_r, 0))
+    std_r = np.sqrt(np.maximum(_box(ref * ref, win) - mean_r * mean_r, 0))
     volume = np.empty((h, w, n), np.uint8)
-    costs = np.empty((len(sources), h, w), np.float32)
-    grid = np.stack([*np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), np.ones((h, w))])
-    margin = win // 2
+    ones = [np.ones(img.shape, np.uint8) for img, *_ in sources]
+    denom_r = std_r + np.float32(1e-3)
     for d, inverse_depth in enumerate(inv):
+        best = second = None
         for s, (img, K_src, R_rel, t_rel) in enumerate(sources):
             H = plane_homography(Kr, _opencv_K(K_src), R_rel, t_rel, 1.0 / inverse_depth)
-            warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            # where the source sees the pixel (box filters spread NaN, so the mask is computed apart)
-            q = np.tensordot(H, grid, axes=1)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                x, y = q[0] / q[2], q[1] / q[2]
-            inside = (q[2] > 0) & (x >= margin) & (x <= img.shape[1] - 1 - margin) & \
-                (y >= margin) & (y <= img.shape[0] - 1 - margin)
+            flags = cv2.WARP_INVERSE_MAP
+            warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR | flags)
+            # where the source sees the pixel (a warped mask: box filters would spread NaN borders)
+            inside = cv2.warpPerspective(ones[s], H, (w, h), flags=cv2.INTER_NEAREST | flags)
             mean_s = _box(warped, win)
             cov = _box(warped * ref, win) - mean_s * mean_r
-            var_s = _box(warped * warped, win) - mean_s * mean_s
-            ncc = cov / (std_r * np.sqrt(np.maximum(var_s, 0)) + 1e-3)
-            costs[s] = np.where(inside, (1 - np.clip(ncc, -1, 1)) * 0.5, 1.0)
-        best = np.partition(costs, k - 1, axis=0)[:k].mean(axis=0) if k < len(sources) else costs.mean(axis=0)
-        volume[:, :, d] = np.round(best * COST_LEVELS).astype(np.uint8)
+            std_s = np.sqrt(np.maximum(_box(warped * warped, win) - mean_s * mean_s, 0))
+            cost = (1 - np.clip(cov / (denom_r * (std_s + np.float32(1e-3))), -1, 1)) * np.float32(0.5)
+            cost[inside == 0] = 1.0
+            if k == 1 or len(sources) == 1:
+                best = cost if best is None else np.minimum(best, cost)
+            elif best is None:
+                best, second = cost, np.full_like(cost, 1.0)
+            else:  # running smallest two
+                second = np.minimum(second, np.maximum(best, cost))
+                best = np.minimum(best, cost)
+        aggregated = best if second is None else (best + second) * np.float32(0.5)
+        volume[:, :, d] = np.round(aggregated * COST_LEVELS).astype(np.uint8)
     guide = np.clip(ref, 0, 255).astype(np.uint8)
     smoothed = aggregate(volume, guide, options.p1, options.p2, paths=((0, 1), (0, -1), (1, 0), (-1, 0)))
     index = winner_take_all(smoothed, options.uniqueness)

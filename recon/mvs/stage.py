@@ -2,8 +2,8 @@
 
 Workspace layout (COLMAP's dense layout where it has one):
     dense/images/NAME.png                          undistorted PINHOLE images at the dense size
-    dense/stereo/depth_maps/NAME.photometric.bin   plane-sweep depth (COLMAP array format, 0 = none)
-    dense/stereo/confidence/NAME.ncc.bin           NCC of the chosen depth
+    dense/stereo/depth_maps/IMAGE.photometric.bin  plane-sweep depth (COLMAP's name and array format, 0 = none)
+    dense/stereo/confidence/IMAGE.ncc.bin          NCC of the chosen depth
     dense/views.json                               cameras, sources and depth ranges per view
     dense/fused.ply                                fused cloud (colours, normals, supporting views)
 """
@@ -35,11 +35,11 @@ def clear_fusion(ws) -> None:
 
 
 def _depth_path(ws, name: str) -> Path:
-    return dense_dir(ws) / "stereo" / "depth_maps" / f"{Path(name).stem}.photometric.bin"
+    return dense_dir(ws) / "stereo" / "depth_maps" / f"{name}.photometric.bin"
 
 
 def _confidence_path(ws, name: str) -> Path:
-    return dense_dir(ws) / "stereo" / "confidence" / f"{Path(name).stem}.ncc.bin"
+    return dense_dir(ws) / "stereo" / "confidence" / f"{name}.ncc.bin"
 
 
 def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray]:

@@ -93,16 +93,17 @@ def winner_take_all(volume: np.ndarray, uniqueness: float = 0.05) -> np.ndarray:
     """Left disparities with parabola sub-pixel refinement; ``inf`` where the best cost is not lower, by
     at least the fraction ``uniqueness``, than the best cost more than one disparity away."""
     h, w, n = volume.shape
-    v = volume.astype(np.float32)
-    d = v.argmin(axis=2)
-    rows, cols = np.indices((h, w))
-    best = v[rows, cols, d]
-    masked = v.copy()
+    d = volume.argmin(axis=2)
+
+    def at(offset):
+        return np.take_along_axis(volume, np.clip(d + offset, 0, n - 1)[:, :, None], 2)[:, :, 0].astype(np.float32)
+
+    best, lo, hi = at(0), at(-1), at(1)
+    masked = volume.copy()
+    top = np.iinfo(volume.dtype).max if np.issubdtype(volume.dtype, np.integer) else np.inf
     for k in (-1, 0, 1):
-        masked[rows, cols, np.clip(d + k, 0, n - 1)] = np.inf
-    second = masked.min(axis=2)
-    lo = v[rows, cols, np.clip(d - 1, 0, n - 1)]
-    hi = v[rows, cols, np.clip(d + 1, 0, n - 1)]
+        np.put_along_axis(masked, np.clip(d + k, 0, n - 1)[:, :, None], top, 2)
+    second = masked.min(axis=2).astype(np.float32)
     denom = lo - 2 * best + hi
     inner = (d > 0) & (d < n - 1) & (denom > 0)
     offset = np.where(inner, (lo - hi) / (2 * np.where(denom > 0, denom, 1)), 0)

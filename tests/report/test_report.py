@@ -1,0 +1,68 @@
+"""The HTML report (opened in headless Chromium where installed) and ``recon view``."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+
+import pytest
+
+from recon.cli import main
+from recon.report import SECTIONS
+from tests.conftest import SAMPLE, copy_images, run_recon
+
+FIVE = [f"templeSR000{i}.png" for i in range(1, 6)]
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("report")
+    imgs = copy_images(SAMPLE, tmp / "imgs", FIVE)
+    return run_recon(imgs, tmp / "ws", until="report", overrides=["dense.max_image_size=240"])
+
+
+def _chromium() -> str:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    pytest.skip("headless Chromium is not installed (Debian package chromium; .ci/run installs it)")
+
+
+def test_report_is_self_contained_with_every_section(small_run):
+    page = (small_run.root / "report.html").read_text()
+    for key in SECTIONS:
+        assert f'<section id="{key}">' in page
+    assert not re.search(r"""(src|href)=["']https?://""", page)  # nothing fetched from the network
+    assert page.count("data:image/png;base64,") >= 8
+
+
+def test_report_renders_in_headless_chromium(small_run, tmp_path):
+    browser = _chromium()
+    url = (small_run.root / "report.html").as_uri()
+    flags = ["--headless", "--no-sandbox", "--disable-gpu"]
+    dom = subprocess.run([browser, *flags, "--dump-dom", url], capture_output=True, text=True, timeout=120).stdout
+    for key in SECTIONS:
+        assert f'id="{key}"' in dom
+    drawn = re.search(r'data-viewer-pixels="(\d+)"', dom)
+    assert drawn and int(drawn.group(1)) > 1000  # the 3D view drew the cloud
+    shot = tmp_path / "report.png"
+    subprocess.run([browser, *flags, "--window-size=1200,4000", f"--screenshot={shot}", url], capture_output=True,
+                   timeout=120)
+    from PIL import Image
+
+    image = Image.open(shot).convert("L")
+    assert image.size == (1200, 4000) and len(set(image.getdata())) > 50
+
+
+def test_report_command_and_view_screenshot(small_run, tmp_path, capsys):
+    assert main(["report", str(small_run.root), "--gt", str(SAMPLE / "templeSR_par.txt")]) == 0
+    assert "AUC@1/5/10" in (small_run.root / "report.html").read_text()
+    for what in ("sparse", "dense", "mesh"):
+        out = tmp_path / f"{what}.png"
+        assert main(["view", str(small_run.root), "--what", what, "--screenshot", str(out)]) == 0
+        from PIL import Image
+
+        assert len(set(Image.open(out).convert("L").getdata())) > 10
+    capsys.readouterr()
