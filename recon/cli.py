@@ -27,6 +27,10 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a preset option, e.g. --set features.max_num_features=4096 (repeatable)")
     p.add_argument("--workers", type=int, metavar="N", help="parallel worker processes (default: all cores)")
+    p.add_argument("--executor", choices=("local", "dask"), help="where parallel stages run: a local process "
+                   "pool (default) or Dask distributed")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="with --executor dask: a running Dask scheduler (default: start a LocalCluster)")
     p.add_argument("--single-camera", action="store_true", help="one camera for all images")
     p.add_argument("--camera-model", metavar="MODEL",
                    help="SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL (default), RADIAL or OPENCV")
@@ -300,6 +304,10 @@ def _options_from_args(args):
         if args.workers < 1:
             raise ReconError("--workers must be at least 1")
         options.workers = args.workers
+    if args.executor:
+        options.executor = args.executor
+    if args.scheduler:
+        options.scheduler = args.scheduler
     if args.single_camera:
         options.ingest.single_camera = True
     if args.camera_model:

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from recon import ReconError
 
-PRESET_DIR = Path(__file__).resolve().parent.parent / "pipelines"
+# The repository's pipelines/ (editable install), or $RECON_PRESETS (the Docker image sets it).
+PRESET_DIR = Path(os.environ.get("RECON_PRESETS") or Path(__file__).resolve().parent.parent / "pipelines")
 
 
 @dataclass
@@ -149,6 +151,8 @@ class RunOptions:
     """Everything a run needs; one section per stage, as in the preset files."""
 
     workers: int = 0  # 0 = all cores
+    executor: str = "local"  # local | dask
+    scheduler: str = ""  # dask: tcp://HOST:PORT of a running scheduler; empty starts a LocalCluster
     check_colmap: bool = False
     ingest: IngestOptions = field(default_factory=IngestOptions)
     features: FeatureOptions = field(default_factory=FeatureOptions)

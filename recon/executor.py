@@ -1,6 +1,7 @@
 """Executors: map a picklable function over work units, results streamed back to the one writer (the driver).
 
-Work units carry paths and parameters, not large arrays. ``workers == 1`` runs in-process.
+Work units carry paths and parameters, not large arrays. ``LocalExecutor`` (a process pool; with
+``workers == 1`` in-process) and ``DaskExecutor`` (Dask distributed) have the same interface.
 """
 
 from __future__ import annotations
@@ -109,3 +110,96 @@ class LocalExecutor:
                 nxt = next(queue, None)
                 if nxt is not None:
                     pending[pool.submit(_measured, fn, nxt)] = nxt
+
+
+class DaskExecutor:
+    """The same interface on Dask distributed: an existing scheduler (``tcp://HOST:PORT``) or, without
+    one, a ``LocalCluster`` of ``workers`` single-threaded worker processes. Work units and results
+    travel by pickle; the driver stays the one writer. A worker that dies mid-task has its task rerun
+    elsewhere by the scheduler, so every unit's result arrives exactly once."""
+
+    def __init__(self, workers: int = 0, scheduler: str = ""):
+        from distributed import Client, LocalCluster
+
+        self._cluster = None
+        self._saved_env = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
+        if scheduler:
+            self.client = Client(scheduler)
+        else:
+            os.environ.update(_SINGLE_THREAD_ENV)  # inherited by the worker processes
+            self._cluster = LocalCluster(n_workers=default_workers(workers), threads_per_worker=1, processes=True,
+                                         dashboard_address=None)
+            self.client = Client(self._cluster)
+        self.client.register_plugin(_single_thread_plugin())
+        self.workers = max(1, len(self.client.scheduler_info()["workers"]))
+        self.worker_peak_mb = 0.0
+
+    def map_unordered(self, fn: Callable, items: Iterable) -> Iterator[tuple[object, object]]:
+        from distributed import as_completed
+
+        items = list(items)
+        if not items:
+            return
+        futures = {}
+        queue = iter(items)
+        pending = as_completed()
+        for item in queue:
+            future = self.client.submit(_measured, fn, item, pure=False)
+            futures[future.key] = item
+            pending.add(future)
+            if len(futures) >= 2 * self.workers:
+                break
+        for future in pending:
+            item = futures.pop(future.key)
+            result, peak = future.result()
+            self.worker_peak_mb = max(self.worker_peak_mb, peak)
+            yield item, result
+            nxt = next(queue, None)
+            if nxt is not None:
+                new = self.client.submit(_measured, fn, nxt, pure=False)
+                futures[new.key] = nxt
+                pending.add(new)
+
+    def close(self) -> None:
+        self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+        for key, value in self._saved_env.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+def _single_thread_plugin():
+    """A Dask worker plugin that makes OpenCV single-threaded in every (re)started worker (defined here
+    so that importing this module does not import distributed; cloudpickle ships it by value)."""
+    from distributed import WorkerPlugin
+
+    class SingleThread(WorkerPlugin):
+        name = "recon-single-thread"
+
+        def setup(self, worker) -> None:
+            _init_worker()
+
+    return SingleThread()
+
+
+def make_executor(kind: str, workers: int = 0, scheduler: str = ""):
+    """``local`` (process pool, the default) or ``dask``."""
+    if kind == "local":
+        if scheduler:
+            from recon import ReconError
+
+            raise ReconError("--scheduler needs --executor dask")
+        return LocalExecutor(workers)
+    if kind == "dask":
+        try:
+            return DaskExecutor(workers, scheduler)
+        except OSError as exc:
+            from recon import ReconError
+
+            raise ReconError(f"cannot reach the Dask scheduler {scheduler!r}: {exc}") from None
+    from recon import ReconError
+
+    raise ReconError(f"unknown executor {kind!r}: choose local or dask")

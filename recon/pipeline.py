@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 from recon import ReconError, __version__
 from recon.config import RunOptions
-from recon.executor import LocalExecutor, peak_rss_mb, reset_peak_rss
+from recon.executor import LocalExecutor, make_executor, peak_rss_mb, reset_peak_rss
 from recon.workspace import Workspace, now
 
 
@@ -32,11 +32,11 @@ class Context:
     options: RunOptions
     log: logging.Logger
     quiet: bool = False
-    executor: LocalExecutor = field(default=None)
+    executor: LocalExecutor = field(default=None)  # or a DaskExecutor: the same interface
 
     def __post_init__(self):
         if self.executor is None:
-            self.executor = LocalExecutor(self.options.workers)
+            self.executor = make_executor(self.options.executor, self.options.workers, self.options.scheduler)
 
     def progress(self, total: int, desc: str):
         """A progress bar with ETA on stderr; silent with --quiet or when stderr is not a terminal."""

@@ -1,0 +1,62 @@
+"""Parallel stages with 1 and 2 workers, local process pool and Dask LocalCluster, one run.
+
+    python bench/scale.py [IMAGES]       (default: the embedded temple sample)
+
+Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
+executor and worker count, and the speed-up over one local worker. Each configuration runs from a
+fresh workspace; the sparse model for the dense stage is computed once and copied.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def stage_time(images: Path, ws_dir: Path, until: str, executor: str, workers: int, overrides=()) -> float:
+    from recon.config import load_options
+    from recon.pipeline import Context, run_pipeline
+    from recon.workspace import Workspace
+
+    options = load_options("default", list(overrides))
+    options.workers, options.executor = workers, executor
+    ws = Workspace(ws_dir)
+    ws.create(images)
+    run_pipeline(Context(ws, options, logging.getLogger("bench"), quiet=True), until=until)
+    return json.loads((ws_dir / "summary.json").read_text())["stages"][until]["wall_s"]
+
+
+def main() -> int:
+    root = Path(__file__).resolve().parent.parent
+    images = Path(sys.argv[1]) if len(sys.argv) > 1 else root / "datasets" / "temple_sparse_ring"
+    dense = ["dense.max_image_size=640"]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        stage_time(images, tmp / "base", "sfm", "local", 2, dense)
+        print(f"{'stage':<10} {'executor':<9} {'workers':>7} {'wall s':>8} {'speed-up':>9}")
+        for stage in ("features", "dense"):
+            reference = None
+            for executor, workers in (("local", 1), ("local", 2), ("dask", 2)):
+                ws = tmp / f"{stage}_{executor}_{workers}"
+                if stage == "dense":
+                    shutil.copytree(tmp / "base", ws)
+                    for later in ("dense", "fusion"):
+                        shutil.rmtree(ws / later, ignore_errors=True)
+                    state = json.loads((ws / "state.json").read_text())
+                    state.pop("dense", None)
+                    (ws / "state.json").write_text(json.dumps(state))
+                seconds = stage_time(images, ws, stage, executor, workers, dense)
+                reference = reference or seconds
+                print(f"{stage:<10} {executor:<9} {workers:>7} {seconds:>8.1f} {reference / seconds:>8.2f}×", flush=True)
+    print("cluster-split SfM of large scenes: not built (see the scale-out issue)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

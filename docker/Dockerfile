@@ -1,0 +1,31 @@
+# recon, CPU-only image. Build from the repository root:
+#   docker build -f docker/Dockerfile -t recon .
+# Run:  docker run --rm -v "$PWD/photos:/data/photos:ro" -v "$PWD/work:/data/work" recon run /data/photos -o /data/work
+
+# Stage 1: build the wheel of recon and resolve the locked dependencies into a virtual environment.
+FROM python:3.11-slim-bookworm AS build
+WORKDIR /src
+COPY pyproject.toml constraints.txt README.md ./
+COPY recon ./recon
+COPY pipelines ./pipelines
+RUN python -m venv /opt/recon \
+ && /opt/recon/bin/pip install --no-cache-dir --upgrade pip==24.3.1 \
+ && /opt/recon/bin/pip install --no-cache-dir -c constraints.txt .
+
+# Stage 2: the runtime: the virtual environment, the presets, the system libraries open3d and VTK
+# load (libusb, Mesa EGL/GL for offscreen rendering), and a non-root user.
+FROM python:3.11-slim-bookworm
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libusb-1.0-0 libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgomp1 \
+ && rm -rf /var/lib/apt/lists/* \
+ && useradd --create-home --uid 1000 recon
+COPY --from=build /opt/recon /opt/recon
+COPY pipelines /opt/recon/pipelines
+ENV PATH=/opt/recon/bin:$PATH \
+    RECON_PRESETS=/opt/recon/pipelines \
+    VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow \
+    PYTHONUNBUFFERED=1
+USER recon
+WORKDIR /data
+ENTRYPOINT ["recon"]
+CMD ["--help"]
