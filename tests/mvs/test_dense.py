@@ -133,3 +133,26 @@ def test_dense_resumes_per_view(dense_run, tmp_path):
     options.workers = 1
     stage.run(Context(ws, options, logging.getLogger("test"), quiet=True))
     assert {p: p.stat().st_mtime_ns for p in maps} == stamps
+
+
+def test_glb_passes_the_khronos_validator(dense_run, tmp_path_factory):
+    """`gltf-validator` (npm) reports no error on our GLB; skipped where node/npm or the package is unavailable."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if not node or not npm:
+        pytest.skip("node and npm are needed for the Khronos glTF validator")
+    prefix = tmp_path_factory.mktemp("gltf_validator")
+    install = subprocess.run([npm, "install", "--prefix", str(prefix), "gltf-validator"], capture_output=True,
+                             text=True, timeout=300)
+    if install.returncode != 0:
+        pytest.skip(f"npm could not install gltf-validator: {install.stderr.strip()[-200:]}")
+    script = prefix / "validate.js"
+    shutil.copy(Path(__file__).with_name("gltf_validate.js"), script)
+    _, ws = dense_run
+    result = subprocess.run([node, str(script), str(ws.root / "mesh" / "mesh.glb")], capture_output=True, text=True,
+                            timeout=300, cwd=prefix)
+    report = json.loads(result.stdout)
+    assert result.returncode == 0 and report["errors"] == 0, report
