@@ -3,8 +3,10 @@
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
-executor and worker count, and the speed-up over one local worker. Each configuration runs from a
-fresh workspace; the sparse model for the dense stage is computed once and copied.
+executor and worker count, and the speed-up over one local worker. One local worker runs in-process
+and is held to one thread here (OpenCV would otherwise use every core), so the ratio is one core
+against two. Each configuration runs from a fresh workspace; the sparse model for the dense stage is
+computed once and copied.
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ def stage_time(images: Path, ws_dir: Path, until: str, executor: str, workers: i
 
     options = load_options("default", list(overrides))
     options.workers, options.executor = workers, executor
+    import cv2
+
+    cv2.setNumThreads(1 if workers == 1 else -1)
     ws = Workspace(ws_dir)
     ws.create(images)
     run_pipeline(Context(ws, options, logging.getLogger("bench"), quiet=True), until=until)
