@@ -5,8 +5,8 @@
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
 executor and worker count, and the speed-up over one local worker. One local worker runs in-process
 and is held to one thread here (OpenCV would otherwise use every core), so the ratio is one core
-against two. Each configuration runs from a fresh workspace; the sparse model for the dense stage is
-computed once and copied.
+against two. Each configuration runs in a fresh Python process from a fresh workspace; the sparse
+model for the dense stage is computed once and copied.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -37,7 +38,18 @@ def stage_time(images: Path, ws_dir: Path, until: str, executor: str, workers: i
     return json.loads((ws_dir / "summary.json").read_text())["stages"][until]["wall_s"]
 
 
+def timed(images: Path, ws: Path, stage: str, executor: str, workers: int, overrides) -> float:
+    """stage_time in a child process, so that no run inherits another's state."""
+    args = [sys.executable, __file__, "--one", str(images), str(ws), stage, executor, str(workers), *overrides]
+    out = subprocess.run(args, capture_output=True, text=True, check=True).stdout
+    return float(out.strip().splitlines()[-1])
+
+
 def main() -> int:
+    if sys.argv[1:2] == ["--one"]:
+        images, ws, stage, executor, workers, *overrides = sys.argv[2:]
+        print(stage_time(Path(images), Path(ws), stage, executor, int(workers), overrides))
+        return 0
     root = Path(__file__).resolve().parent.parent
     images = Path(sys.argv[1]) if len(sys.argv) > 1 else root / "datasets" / "temple_sparse_ring"
     dense = ["dense.max_image_size=640"]
@@ -56,7 +68,7 @@ def main() -> int:
                     state = json.loads((ws / "state.json").read_text())
                     state.pop("dense", None)
                     (ws / "state.json").write_text(json.dumps(state))
-                seconds = stage_time(images, ws, stage, executor, workers, dense)
+                seconds = timed(images, ws, stage, executor, workers, dense)
                 reference = reference or seconds
                 print(f"{stage:<10} {executor:<9} {workers:>7} {seconds:>8.1f} {reference / seconds:>8.2f}×", flush=True)
     print("cluster-split SfM of large scenes: not built (see the scale-out issue)")

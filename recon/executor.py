@@ -126,9 +126,17 @@ class DaskExecutor:
         if scheduler:
             self.client = Client(scheduler)
         else:
+            import dask
+
             os.environ.update(_SINGLE_THREAD_ENV)  # inherited by the worker processes
-            self._cluster = LocalCluster(n_workers=default_workers(workers), threads_per_worker=1, processes=True,
-                                         dashboard_address=None)
+            # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 in their workers, which also freezes glibc's
+            # mmap threshold at 128 KiB: every large temporary array is then mapped and unmapped, and
+            # the plane sweep runs twice as slowly. Keep such arrays on the heap instead.
+            environ = {"MALLOC_TRIM_THRESHOLD_": 1 << 28, "MALLOC_MMAP_THRESHOLD_": 1 << 24}
+            with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in environ.items()}
+                                 | {"distributed.worker.profile.enabled": False}):
+                self._cluster = LocalCluster(n_workers=default_workers(workers), threads_per_worker=1,
+                                             processes=True, dashboard_address=None)
             self.client = Client(self._cluster)
         self.client.register_plugin(_single_thread_plugin())
         self.workers = max(1, len(self.client.scheduler_info()["workers"]))
