@@ -36,9 +36,9 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
     watertight unless ``trim_quantile`` > 0 drops the vertices of the lowest density quantile."""
     import open3d as o3d
 
-    oriented = np.linalg.norm(normals, axis=1) > 0.5  # fused points whose pixels had no normal carry zeros
-    points, normals = points[oriented], normals[oriented]
-    colors = None if colors is None else colors[oriented]
+    keep = core_points(points) & (np.linalg.norm(normals, axis=1) > 0.5)  # zero normal: no neighbours
+    points, normals = points[keep], normals[keep]
+    colors = None if colors is None else colors[keep]
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pcd.normals = o3d.utility.Vector3dVector(normals.astype(np.float64))
     if colors is not None:
@@ -52,6 +52,14 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
     if colors is not None:
         vertex_colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).round().astype(np.uint8)
     return vertices, faces, vertex_colors
+
+
+def core_points(points: np.ndarray, quantile: float = 0.005, grow: float = 0.1) -> np.ndarray:
+    """Mask of the points inside the box of the ``quantile``…1−``quantile`` coordinates grown by
+    ``grow``: stray fused points far out would stretch Poisson's octree and coarsen the whole mesh."""
+    lo, hi = np.quantile(points, quantile, axis=0), np.quantile(points, 1 - quantile, axis=0)
+    margin = grow * (hi - lo)
+    return np.all((points >= lo - margin) & (points <= hi + margin), axis=1)
 
 
 def trim_to_cloud(vertices, faces, colors, points: np.ndarray, max_distance: float):
@@ -102,9 +110,10 @@ def run(ctx) -> dict:
                                                opts.trim_quantile)
         write_mesh(mesh_dir(ws) / "mesh_closed.ply", vertices, faces, colors)
         closed = bool(trimesh.Trimesh(vertices, faces, process=False).is_watertight)
-        extent = float(np.max(cloud.points.max(0) - cloud.points.min(0)))
-        vertices, faces, colors = trim_to_cloud(vertices, faces, colors, cloud.points,
-                                                opts.trim_distance * extent / 2**opts.poisson_depth)
+        core = cloud.points[core_points(cloud.points)]
+        extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
+        vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core,
+                                                opts.trim_distance * 1.1 * extent / 2**opts.poisson_depth)
     elif opts.method == "tsdf":
         from recon.mvs.stage import load_depth_views
 
