@@ -6,6 +6,7 @@ import re
 import shutil
 import subprocess
 
+import numpy as np
 import pytest
 
 from recon.cli import main
@@ -53,7 +54,7 @@ def test_report_renders_in_headless_chromium(small_run, tmp_path):
     from PIL import Image
 
     image = Image.open(shot).convert("L")
-    assert image.size == (1200, 4000) and len(set(image.getdata())) > 50
+    assert image.size == (1200, 4000) and len(np.unique(np.asarray(image))) > 50
 
 
 def test_report_command_and_view_screenshot(small_run, tmp_path, capsys):
@@ -64,5 +65,5 @@ def test_report_command_and_view_screenshot(small_run, tmp_path, capsys):
         assert main(["view", str(small_run.root), "--what", what, "--screenshot", str(out)]) == 0
         from PIL import Image
 
-        assert len(set(Image.open(out).convert("L").getdata())) > 10
+        assert len(np.unique(np.asarray(Image.open(out).convert("L")))) > 10
     capsys.readouterr()
