@@ -89,8 +89,8 @@ def check_colmap(ws, options, gt: Path | None = None, sides=SIDES, log=None) -> 
     """Run (or reuse) the check for workspace ``ws``; returns the colmap.json record."""
     import pycolmap
 
-    from recon.eval.compare import compare_poses, model_statistics, poses_of
-    from recon.eval.poses import evaluate_poses, read_gt_poses
+    from recon.eval.compare import compare_poses, model_statistics
+    from recon.eval.poses import poses_of, read_gt_poses
 
     ours_model = ws.root / "sparse" / "0"
     sfm_state = ws.read_state().get("sfm", {})
@@ -111,7 +111,7 @@ def check_colmap(ws, options, gt: Path | None = None, sides=SIDES, log=None) -> 
     record = {"key": key, "images": len(ws.read_ingest().get("images", [])) or None,
               "recon": {**model_statistics(ours), **_ours(ws), "registered_names": sorted(ours_poses)}}
     if gt_poses:
-        record["recon"]["vs_gt"] = _score(evaluate_poses, ours_poses, gt_poses)
+        record["recon"]["vs_gt"] = _score(ours_poses, gt_poses)
     context = mp.get_context("spawn")
     for side in sides:
         if log:
@@ -129,7 +129,7 @@ def check_colmap(ws, options, gt: Path | None = None, sides=SIDES, log=None) -> 
             entry.update(model_statistics(rec), registered_names=sorted(poses),
                          comparison=compare_poses(ours_poses, poses))
             if gt_poses:
-                entry["vs_gt"] = _score(evaluate_poses, poses, gt_poses)
+                entry["vs_gt"] = _score(poses, gt_poses)
         else:
             entry.update(registered=0, comparison={"flagged": True, "reasons": ["COLMAP built no model"]})
         entry["time_ratio"] = record["recon"]["wall_s"] / entry["wall_s"] if side == "full" else None
@@ -139,9 +139,12 @@ def check_colmap(ws, options, gt: Path | None = None, sides=SIDES, log=None) -> 
     return record
 
 
-def _score(evaluate, poses, gt) -> dict:
+def _score(poses, gt) -> dict:
+    """The AUC and error summary of ``poses`` against ``gt``, or the reason it cannot be computed."""
+    from recon.eval.poses import evaluate_poses
+
     try:
-        m = evaluate(poses, gt)
+        m = evaluate_poses(poses, gt)
     except ReconError as exc:
         return {"error": str(exc)}
     return {k: m[k] for k in ("n_registered", "n_gt", "auc1", "auc5", "auc10", "rot_err_deg_median",

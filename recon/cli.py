@@ -226,7 +226,7 @@ def _cmd_calibrate(args) -> int:
 
     from recon.stereo.calibrate import CalibrationOptions, calibrate, corners_picture, write_calibration
     from recon.stereo.rectify import lines_picture, rectification, rectify_pair
-    from recon.stereo.workflow import _write_png
+    from recon.io.images import write_png
 
     kind, _, dims = args.pattern.partition(":")
     try:
@@ -254,7 +254,7 @@ def _cmd_calibrate(args) -> int:
     first = next(p for p in left if p.name in calib.views)
     picture = corners_picture(first, options.pattern)
     if picture is not None:
-        _write_png(out / "corners.png", picture)
+        write_png(out / "corners.png", picture)
     print(f"views used {len(calib.views)}, dropped {len(calib.dropped)}"
           + "".join(f"\n  {name}: {why}" for name, why in calib.dropped.items()))
     print(f"left: RMS {calib.left.rms:.3f} px, fx {calib.left.K[0][0]:.1f} fy {calib.left.K[1][1]:.1f}")
@@ -262,7 +262,7 @@ def _cmd_calibrate(args) -> int:
         rect = rectification(calib)
         i = [p.name for p in left].index(first.name)
         pair = rectify_pair(rect, cv2.imread(str(left[i])), cv2.imread(str(right[i])))
-        _write_png(out / "rectified.png", lines_picture(*pair))
+        write_png(out / "rectified.png", lines_picture(*pair))
         print(f"right: RMS {calib.right.rms:.3f} px; stereo RMS {calib.rms:.3f} px; baseline {calib.baseline:.5g}")
     print(f"wrote {out / 'calibration.json'}")
     return 0
@@ -288,7 +288,7 @@ def _cmd_stereo(args) -> int:
         return 0
     if not (args.left and args.right):
         raise ReconError("recon stereo needs LEFT and RIGHT images (or --sequence LEFT_DIR RIGHT_DIR)")
-    record = run_pair(args.left, args.right, args.output, options, calib)
+    record, _ = run_pair(args.left, args.right, args.output, options, calib)
     print(f"disparity {args.output / 'disparity.pfm'}: {100 * record['consistent_fraction']:.1f} % consistent, "
           f"{record['disparity_s']:.2f} s ({record['disparity_s_per_megapixel']:.2f} s/MP)")
     if "points" in record:

@@ -26,15 +26,6 @@ def model_statistics(rec) -> dict:
     }
 
 
-def poses_of(rec) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    out = {}
-    for image in rec.images.values():
-        if image.has_pose:
-            pose = image.cam_from_world()
-            out[image.name] = (pose.rotation.matrix(), np.asarray(pose.translation))
-    return out
-
-
 def compare_poses(ours: dict, reference: dict, rotation_flag_deg: float = ROTATION_FLAG_DEG) -> dict:
     """Per-image and summary differences of ``ours`` against ``reference`` (name → (R, t)), with flags:
     images whose rotation differs by more than ``rotation_flag_deg`` and images registered by one side."""

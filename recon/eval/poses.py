@@ -108,16 +108,20 @@ def evaluate_poses(est: dict[str, tuple[np.ndarray, np.ndarray]],
     return result
 
 
-def read_colmap_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(path))
+def poses_of(rec) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """name → (R, t) cam_from_world of the posed images of a pycolmap.Reconstruction."""
     out = {}
     for image in rec.images.values():
         if image.has_pose:
             pose = image.cam_from_world()
             out[image.name] = (pose.rotation.matrix(), np.asarray(pose.translation))
     return out
+
+
+def read_colmap_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    import pycolmap
+
+    return poses_of(pycolmap.Reconstruction(str(path)))
 
 
 def read_gt_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:

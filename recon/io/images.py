@@ -171,3 +171,16 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
     import cv2
 
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """An 8-bit image (grey, or BGR as OpenCV holds it) as PNG, atomically."""
+    import cv2
+
+    from recon import ReconError
+    from recon.io.atomic import write_bytes
+
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise ReconError(f"{path}: PNG encoding failed")
+    write_bytes(Path(path), data.tobytes())

@@ -11,7 +11,7 @@ import numpy as np
 
 from recon import ReconError
 from recon.camera.projection import project, to_unified
-from recon.io.atomic import write_bytes
+from recon.io.images import write_png
 
 
 @dataclass
@@ -73,10 +73,7 @@ def load_views(rec, images_dir: Path, out_dir: Path, max_size: int) -> tuple[lis
             if src.shape[1] != cam.width or src.shape[0] != cam.height:
                 raise ReconError(f"{image.name}: {src.shape[1]}x{src.shape[0]} px on disk but "
                                  f"{cam.width}x{cam.height} in the sparse model")
-            ok, data = cv2.imencode(".png", cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
-            if not ok:
-                raise ReconError(f"{image.name}: the undistorted image could not be encoded")
-            write_bytes(target, data.tobytes())
+            write_png(target, cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
         pose = image.cam_from_world()
         ids = np.array([p.point3D_id for p in image.points2D if p.has_point3D()], np.int64)
         views.append(DenseView(image.name, K, pose.rotation.matrix(), np.asarray(pose.translation), w, h, ids))

@@ -8,10 +8,13 @@ from __future__ import annotations
 import numpy as np
 
 
-def _o3d_cloud(points: np.ndarray, voxel: float):
+def _o3d_cloud(points: np.ndarray, voxel: float, colors: np.ndarray | None = None):
+    """Open3D cloud (uint8 RGB colours optional), voxel-down-sampled, with normals."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    if colors is not None:
+        pc.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64) / 255.0)
     pc = pc.voxel_down_sample(voxel)
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
     return pc
@@ -83,18 +86,10 @@ def icp_colored(src: np.ndarray, src_colors: np.ndarray, dst: np.ndarray, dst_co
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-
-    def cloud(points, colors, voxel):
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-        pc.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64) / 255.0)
-        pc = pc.voxel_down_sample(voxel)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
-        return pc
-
     T = np.asarray(init, np.float64)
     criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=50)
     for voxel in voxels:
-        a, b = cloud(src, src_colors, voxel), cloud(dst, dst_colors, voxel)
+        a, b = _o3d_cloud(src, voxel, src_colors), _o3d_cloud(dst, voxel, dst_colors)
         T = reg.registration_colored_icp(a, b, 1.5 * voxel, T, reg.TransformationEstimationForColoredICP(),
                                          criteria).transformation
     return np.asarray(T)

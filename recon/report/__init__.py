@@ -181,11 +181,11 @@ def _depth(ws) -> str:
 def _thumb(rgb: np.ndarray, alt: str) -> str:
     import cv2
 
-    from recon.report.render import _png
+    from recon.report.render import png_bytes
 
     scale = 240 / max(rgb.shape[:2])
     small = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else rgb
-    return _img(_png(small), alt)
+    return _img(png_bytes(small), alt)
 
 
 def _dense_and_mesh(ws, rec) -> tuple[str, str, tuple]:

@@ -67,12 +67,13 @@ def render(points=None, colors=None, mesh=None, cameras=(), views=((1, -1, 0.8),
             p.add_mesh(lines, color="red", line_width=1)
         p.view_vector(direction)
         p.reset_camera()
-        pictures.append(_png(p.screenshot(return_img=True)))
+        pictures.append(png_bytes(p.screenshot(return_img=True)))
         p.close()
     return pictures
 
 
-def _png(rgb: np.ndarray) -> bytes:
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """An RGB uint8 image as PNG bytes."""
     from PIL import Image
 
     buf = io.BytesIO()

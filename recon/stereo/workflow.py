@@ -25,7 +25,8 @@ import numpy as np
 
 from recon import ReconError
 from recon.geometry.cloud import voxel_down
-from recon.io.atomic import write_bytes, write_json
+from recon.io.atomic import write_json
+from recon.io.images import write_png
 from recon.io.maps import write_pfm
 from recon.io.ply import PointCloud, write_ply
 from recon.stereo.calibrate import Calibration
@@ -54,13 +55,6 @@ def _read(path: Path) -> np.ndarray:
     return img
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise ReconError(f"{path}: PNG encoding failed")
-    write_bytes(path, data.tobytes())
-
-
 def colour_disparity(disparity: np.ndarray, max_disparity: float) -> np.ndarray:
     finite = np.isfinite(disparity)
     scaled = np.clip(np.where(finite, disparity, 0) / max(max_disparity, 1e-6) * 255, 0, 255).astype(np.uint8)
@@ -70,8 +64,8 @@ def colour_disparity(disparity: np.ndarray, max_disparity: float) -> np.ndarray:
 
 
 def run_pair(left_path: Path, right_path: Path, out: Path, options: StereoOptions,
-             calib: Calibration | None = None) -> dict:
-    """Process one pair into ``out``; returns the stereo.json record (with the cloud under "_cloud")."""
+             calib: Calibration | None = None) -> tuple[dict, PointCloud | None]:
+    """Process one pair into ``out``; returns the stereo.json record and the cloud (None without depth)."""
     start = time.perf_counter()
     left, right = _read(left_path), _read(right_path)
     if left.shape != right.shape:
@@ -88,7 +82,7 @@ def run_pair(left_path: Path, right_path: Path, out: Path, options: StereoOption
         rect = rectification(calib, options.alpha)
         left, right = rectify_pair(rect, left, right)
         focal, baseline, doffs, Q = rect.focal, rect.baseline, 0.0, rect.Q
-        _write_png(out / "rectified.png", lines_picture(left, right))
+        write_png(out / "rectified.png", lines_picture(left, right))
     elif focal and baseline:
         cx = (w - 1) / 2 if options.cx is None else options.cx
         cy = (h - 1) / 2 if options.cy is None else options.cy
@@ -101,9 +95,9 @@ def run_pair(left_path: Path, right_path: Path, out: Path, options: StereoOption
     t_disp = time.perf_counter() - t0
     d = result.disparity
     write_pfm(out / "disparity.pfm", d)
-    _write_png(out / "consistent.png", result.consistent.astype(np.uint8) * 255)
+    write_png(out / "consistent.png", result.consistent.astype(np.uint8) * 255)
     max_d = options.disparity.min_disparity + options.disparity.num_disparities
-    _write_png(out / "disparity.png", colour_disparity(d, max_d))
+    write_png(out / "disparity.png", colour_disparity(d, max_d))
     record = {"left": str(left_path), "right": str(right_path), "width": w, "height": h,
               "options": asdict(options), "focal_px": focal, "baseline": baseline, "doffs": doffs,
               "consistent_fraction": float(result.consistent.mean()),
@@ -123,8 +117,7 @@ def run_pair(left_path: Path, right_path: Path, out: Path, options: StereoOption
         record["points"] = len(points)
     record["wall_s"] = time.perf_counter() - start
     write_json(out / "stereo.json", record)
-    record["_cloud"] = cloud
-    return record
+    return record, cloud
 
 
 def run_sequence(left_dir: Path, right_dir: Path, out: Path, options: StereoOptions,
@@ -144,8 +137,7 @@ def run_sequence(left_dir: Path, right_dir: Path, out: Path, options: StereoOpti
     poses, merged, frames = [np.eye(4)], [], []
     previous = None
     for i, (lp, rp) in enumerate(zip(lefts, rights)):
-        record = run_pair(lp, rp, out / "frames" / f"{i:04d}", options, calib)
-        cloud = record.pop("_cloud")
+        record, cloud = run_pair(lp, rp, out / "frames" / f"{i:04d}", options, calib)
         if cloud is None or len(cloud) < 100:
             raise ReconError(f"{lp.name}: too few consistent pixels for a cloud")
         if previous is not None:
