@@ -128,6 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
                       help="default: the mesh if there is one, else the fused cloud, else the sparse model")
     view.add_argument("--screenshot", type=Path, metavar="FILE.png", help="render offscreen into this file")
 
+    merge = sub.add_parser(
+        "merge", help="register several point clouds to each other and merge them",
+        description="Pairwise global registration (FPFH + RANSAC) and ICP, then a multi-way pose graph "
+                    "(Open3D), for clouds of several sub-models, runs or stereo pairs; writes the merged cloud "
+                    "(in the first cloud's frame) and the transforms (OUT.json).")
+    merge.add_argument("clouds", type=Path, nargs="+", help="PLY clouds (two or more)")
+    merge.add_argument("-o", "--output", type=Path, required=True, metavar="MERGED.ply")
+    merge.add_argument("--voxel", type=float, help="registration voxel (default: 1/50 of the first cloud's spread)")
+    merge.add_argument("--with-scale", action="store_true", help="estimate a scale per cloud (separate SfM models)")
+
     chk = sub.add_parser(
         "check-colmap", help="compare a workspace's sparse model with COLMAP's on the same images",
         description="Run pycolmap's incremental mapper on the workspace's own database (same features and "
@@ -200,6 +210,29 @@ def _cmd_view(args) -> int:
     what = show(ws, args.what, args.screenshot)
     if args.screenshot:
         print(f"rendered the {what} into {args.screenshot}")
+    return 0
+
+
+def _cmd_merge(args) -> int:
+    import numpy as np
+
+    from recon.io.atomic import write_json
+    from recon.io.ply import PointCloud, read_point_cloud, write_ply
+    from recon.registration import apply, merge_clouds
+
+    if len(args.clouds) < 2:
+        raise ReconError("recon merge needs at least two clouds")
+    clouds = [read_point_cloud(p) for p in args.clouds]
+    transforms = merge_clouds([c.points for c in clouds], args.voxel, args.with_scale)
+    points = np.vstack([apply(T, c.points) for T, c in zip(transforms, clouds)])
+    colors = None
+    if all(c.colors is not None for c in clouds):
+        colors = np.vstack([c.colors for c in clouds])
+    write_ply(args.output, PointCloud(points, colors))
+    write_json(args.output.with_suffix(".json"), {
+        "convention": "X_first = T X_cloud", "clouds": [str(p) for p in args.clouds],
+        "transforms": [np.asarray(T).tolist() for T in transforms]})
+    print(f"merged {len(clouds)} clouds, {len(points)} points, into {args.output}")
     return 0
 
 
@@ -506,6 +539,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_report(args)
         if args.command == "view":
             return _cmd_view(args)
+        if args.command == "merge":
+            return _cmd_merge(args)
         if args.command == "check-colmap":
             return _cmd_check_colmap(args)
         if args.command == "calibrate":

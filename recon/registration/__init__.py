@@ -25,14 +25,16 @@ def _spread(points: np.ndarray) -> tuple[np.ndarray, float]:
     return centre, float(np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=1))))
 
 
-def coarse_sim3(src: np.ndarray, dst: np.ndarray, voxel: float | None = None, seed: int = 0) -> np.ndarray:
-    """Scale from the ratio of RMS spreads, then rotation and translation by FPFH feature matching
-    with RANSAC on voxel-down-sampled copies (``voxel`` defaults to 1/40 of the target's spread)."""
+def coarse_sim3(src: np.ndarray, dst: np.ndarray, voxel: float | None = None, seed: int = 0,
+                with_scale: bool = True) -> np.ndarray:
+    """Scale from the ratio of RMS spreads (with ``with_scale``; for clouds of the same extent), then
+    rotation and translation by FPFH feature matching with RANSAC on voxel-down-sampled copies
+    (``voxel`` defaults to 1/40 of the target's spread)."""
     import open3d as o3d
 
     c_src, r_src = _spread(src)
     c_dst, r_dst = _spread(dst)
-    scale = r_dst / r_src
+    scale = r_dst / r_src if with_scale else 1.0
     voxel = voxel or r_dst / 40
     scaled = (src - c_src) * scale + c_dst
     a, b = _o3d_cloud(scaled, voxel), _o3d_cloud(dst, voxel)
@@ -97,3 +99,35 @@ def icp_colored(src: np.ndarray, src_colors: np.ndarray, dst: np.ndarray, dst_co
 
 def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
+
+
+def merge_clouds(clouds: list[np.ndarray], voxel: float | None = None, with_scale: bool = False) -> list[np.ndarray]:
+    """Transforms (4×4, into the first cloud's frame) that register every cloud with the others:
+    pairwise coarse (FPFH + RANSAC) and ICP alignment of each cloud to every other one, then a
+    multi-way pose graph (Open3D) whose optimisation spreads the pairwise errors. Rigid unless
+    ``with_scale`` (clouds of separate SfM models differ in scale)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if len(clouds) < 2:
+        return [np.eye(4) for _ in clouds]
+    _, spread = _spread(clouds[0])
+    voxel = voxel or spread / 50
+    graph = reg.PoseGraph()
+    graph.nodes.append(reg.PoseGraphNode(np.eye(4)))
+    odometry = np.eye(4)
+    for i in range(len(clouds)):
+        for j in range(i + 1, len(clouds)):
+            coarse = coarse_sim3(clouds[j], clouds[i], voxel, with_scale=with_scale)
+            T = icp_sim3(clouds[j], clouds[i], coarse, voxel / 2, with_scale=with_scale)  # j → i
+            a, b = _o3d_cloud(clouds[j], voxel), _o3d_cloud(clouds[i], voxel)
+            info = reg.get_information_matrix_from_point_clouds(a, b, 1.5 * voxel, T)
+            if j == i + 1:  # odometry edge: chains the initial poses
+                odometry = odometry @ T
+                graph.nodes.append(reg.PoseGraphNode(odometry.copy()))
+            graph.edges.append(reg.PoseGraphEdge(j, i, T, info, uncertain=j != i + 1))
+    reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                            reg.GlobalOptimizationConvergenceCriteria(),
+                            reg.GlobalOptimizationOption(max_correspondence_distance=1.5 * voxel,
+                                                         edge_prune_threshold=0.25, reference_node=0))
+    return [np.asarray(node.pose) for node in graph.nodes]
