@@ -113,6 +113,7 @@ def merge_clouds(clouds: list[np.ndarray], voxel: float | None = None, with_scal
         return [np.eye(4) for _ in clouds]
     _, spread = _spread(clouds[0])
     voxel = voxel or spread / 50
+    down = [_o3d_cloud(c, voxel) for c in clouds]  # for the information matrices, once per cloud
     graph = reg.PoseGraph()
     graph.nodes.append(reg.PoseGraphNode(np.eye(4)))
     odometry = np.eye(4)
@@ -120,8 +121,7 @@ def merge_clouds(clouds: list[np.ndarray], voxel: float | None = None, with_scal
         for j in range(i + 1, len(clouds)):
             coarse = coarse_sim3(clouds[j], clouds[i], voxel, with_scale=with_scale)
             T = icp_sim3(clouds[j], clouds[i], coarse, voxel / 2, with_scale=with_scale)  # j → i
-            a, b = _o3d_cloud(clouds[j], voxel), _o3d_cloud(clouds[i], voxel)
-            info = reg.get_information_matrix_from_point_clouds(a, b, 1.5 * voxel, T)
+            info = reg.get_information_matrix_from_point_clouds(down[j], down[i], 1.5 * voxel, T)
             if j == i + 1:  # odometry edge: chains the initial poses
                 odometry = odometry @ T
                 graph.nodes.append(reg.PoseGraphNode(odometry.copy()))
