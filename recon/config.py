@@ -81,6 +81,7 @@ class GeometryOptions:
     panoramic_max_angle_deg: float = 1.0  # planar pairs whose baseline/depth is below this angle: pure rotation
     guided_matching: bool = True  # re-match weakly verified pairs along their epipolar lines
     guided_below: int = 200  # ... those with fewer inliers than this
+    guided_epipole_margin: float = 0.5  # ... but not when an epipole is within the image grown by this (forward motion)
     self_calibrate: bool = True  # estimate an untrusted focal from the fundamental matrices
     self_calibration_sharpness: float = 3.0  # cost at focal ×/÷ 1.5 over the minimum needed to accept
 

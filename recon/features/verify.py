@@ -201,6 +201,7 @@ class VerifyTask:
     options: GeometryOptions
     fundamental_only: bool = False
     match_options: MatchOptions | None = None
+    sizes: tuple[tuple[int, int], tuple[int, int]] | None = None  # (width, height) of both images
 
 
 def _points(database: str, image_id: int) -> np.ndarray:
@@ -225,6 +226,23 @@ def guided_matches(p1, p2, desc1, desc2, F, max_error: float, opts: MatchOptions
     return out[best.best_s[out[:, 0]] > -1]  # rows with no candidate near their epipolar line
 
 
+def epipole_inside(F: np.ndarray, size1, size2, margin: float) -> bool:
+    """Whether an epipole of F lies within its image grown by ``margin`` × its size on each side.
+
+    That is forward motion: epipolar lines fan out over the image, and repeated structure along
+    them (façades, paving) gives matches that fit F and are wrong, so no guided matching there.
+    """
+    _, _, Vt = np.linalg.svd(F)
+    _, _, Vt2 = np.linalg.svd(F.T)
+    for e, (w, h) in ((Vt[-1], size1), (Vt2[-1], size2)):
+        if abs(e[2]) < 1e-12:
+            continue
+        x, y = e[:2] / e[2]
+        if -margin * w <= x <= (1 + margin) * w and -margin * h <= y <= (1 + margin) * h:
+            return True
+    return False
+
+
 def verify_pair(task: VerifyTask):
     with Database(task.database, readonly=True) as db:
         matches = db.read_matches(task.image_id1, task.image_id2)
@@ -239,7 +257,8 @@ def verify_pair(task: VerifyTask):
         return F, int(f_mask.sum()), int(h_mask.sum()), x1[keep], x2[keep]
     geom = verify_matches(p1, p2, matches, task.K1, task.K2, task.options)
     if (task.options.guided_matching and task.match_options is not None and geom.F is not None
-            and geom.config in (CALIBRATED, UNCALIBRATED) and len(geom.inliers) < task.options.guided_below):
+            and geom.config in (CALIBRATED, UNCALIBRATED) and len(geom.inliers) < task.options.guided_below
+            and not (task.sizes and epipole_inside(geom.F, *task.sizes, task.options.guided_epipole_margin))):
         desc1 = read_cached(task.database, "descriptors", task.image_id1)
         desc2 = read_cached(task.database, "descriptors", task.image_id2)
         guided = guided_matches(p1, p2, desc1, desc2, geom.F, task.options.max_error, task.match_options)
@@ -326,8 +345,13 @@ def run(ctx) -> dict:
             cam = cameras[camera_of[image_id]]
             return calibration_matrix(cam.model_id, cam.params) if cam.prior_focal_length else None
 
+        def size(image_id):
+            cam = cameras[camera_of[image_id]]
+            return cam.width, cam.height
+
         todo = [
-            VerifyTask(str(ws.database_path), a, b, K(a), K(b), opts, match_options=ctx.options.matches)
+            VerifyTask(str(ws.database_path), a, b, K(a), K(b), opts, match_options=ctx.options.matches,
+                       sizes=(size(a), size(b)))
             for a, b in pairs
             if pair_id(a, b) not in done
         ]

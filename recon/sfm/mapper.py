@@ -86,32 +86,49 @@ class IncrementalMapper:
         return self.normalised_cache[key][kp_idx]
 
     def _triangulate(self, model: Model, track: int) -> bool:
-        """Multi-view DLT of a track's registered observations, with angle, depth and error checks."""
+        """Robust triangulation of a track's registered observations.
+
+        Every pair of observations (up to ``MAX_TRIANGULATION_PAIRS``) proposes a point; the one
+        that the most observations agree with (reprojection error, positive depth), from a pair
+        seeing it under at least the minimum angle, is refined by multi-view DLT on its inliers.
+        Observations that disagree (a wrong match joined into the track) stay inactive.
+        """
         el = self.tracks.elements[track]
-        reg = np.array([i in model.R for i in el[:, 0]])
-        if reg.sum() < 2:
+        reg = np.nonzero([i in model.R for i in el[:, 0]])[0]
+        if len(reg) < 2:
             return False
-        use = np.nonzero(reg)[0]
-        for _ in range(2):
-            X = _dlt([model.R[el[k, 0]] for k in use], [model.t[el[k, 0]] for k in use],
-                     np.stack([self._normalised(model, el[k, 0], np.array([el[k, 1]]))[0] for k in use]))
-            if X is None:
-                return False
-            errors, depths = self._obs_errors(model, X, el[use])
-            good = (errors < self.opt.max_reproj_error) & (depths > 0)
-            if good.all():
-                break
-            use = use[good]
-            if len(use) < 2:
-                return False
-        if _max_angle_deg(X, [-(model.R[el[k, 0]].T @ model.t[el[k, 0]]) for k in use]) < self.opt.min_tri_angle_deg:
+        obs = el[reg]
+        Rs = np.stack([model.R[i] for i in obs[:, 0]])
+        ts = np.stack([model.t[i] for i in obs[:, 0]])
+        uv = np.stack([self._normalised(model, i, np.array([k]))[0] for i, k in obs])
+        centres = -np.einsum("nji,nj->ni", Rs, ts)
+        pairs = _observation_pairs(len(obs))
+        X = _dlt_pairs(Rs, ts, uv, pairs)
+        n_pairs, n_obs = len(pairs), len(obs)
+        errors, depths = self._obs_errors(model, np.repeat(X, n_obs, axis=0), np.tile(obs, (n_pairs, 1)))
+        inlier = ((errors < self.opt.max_reproj_error) & (depths > 0)).reshape(n_pairs, n_obs)
+        angle = _ray_angles_deg(X, centres[pairs[:, 0]], centres[pairs[:, 1]])
+        rows = np.arange(n_pairs)
+        valid = inlier[rows, pairs[:, 0]] & inlier[rows, pairs[:, 1]] & (angle >= self.opt.min_tri_angle_deg)
+        if not valid.any():
+            return False
+        score = np.where(valid, inlier.sum(1) - 1e-3 * errors.reshape(n_pairs, n_obs).clip(max=100).mean(1), -1)
+        best = int(np.argmax(score))
+        use = inlier[best]
+        X_best = X[best]
+        if use.sum() > 2:
+            refined = _dlt(Rs[use], ts[use], uv[use])
+            if refined is not None:
+                err, dep = self._obs_errors(model, refined, obs[use])
+                if ((err < self.opt.max_reproj_error) & (dep > 0)).all():
+                    X_best = refined
+        errors, depths = self._obs_errors(model, X_best, obs)
+        good = (errors < self.opt.max_reproj_error) & (depths > 0)
+        if good.sum() < 2 or _max_angle_deg(X_best, centres[good]) < self.opt.min_tri_angle_deg:
             return False
         active = np.zeros(len(el), bool)
-        errors, depths = self._obs_errors(model, X, el[reg])
-        active[np.nonzero(reg)[0]] = (errors < self.opt.max_reproj_error) & (depths > 0)
-        if active.sum() < 2:
-            return False
-        model.points[track] = X
+        active[reg[good]] = True
+        model.points[track] = X_best
         model.active[track] = active
         return True
 
@@ -377,14 +394,36 @@ class IncrementalMapper:
         return {image, *best}
 
 
+MAX_TRIANGULATION_PAIRS = 64
+
+
+def _observation_pairs(n: int) -> np.ndarray:
+    """Index pairs (a < b) of n observations; a fixed subset when there are too many."""
+    a, b = np.triu_indices(n, 1)
+    pairs = np.stack([a, b], axis=1)
+    if len(pairs) > MAX_TRIANGULATION_PAIRS:
+        pairs = pairs[np.random.default_rng(n).choice(len(pairs), MAX_TRIANGULATION_PAIRS, replace=False)]
+    return pairs
+
+
+def _dlt_rows(Rs, ts, uv) -> np.ndarray:
+    """The two DLT rows u·P₃ − P₁, v·P₃ − P₂ of each observation: (n, 2, 4)."""
+    P = np.concatenate([Rs, ts[:, :, None]], axis=2)
+    return np.stack([uv[:, :1] * P[:, 2] - P[:, 0], uv[:, 1:] * P[:, 2] - P[:, 1]], axis=1)
+
+
+def _dlt_pairs(Rs, ts, uv, pairs) -> np.ndarray:
+    """Two-view DLT point (P, 3) of each observation pair (points at infinity become far away)."""
+    rows = _dlt_rows(Rs, ts, uv)
+    A = np.concatenate([rows[pairs[:, 0]], rows[pairs[:, 1]]], axis=1)
+    X = np.linalg.svd(A)[2][:, -1]
+    w = np.where(np.abs(X[:, 3]) < 1e-12, 1e-12, X[:, 3])
+    return X[:, :3] / w[:, None]
+
+
 def _dlt(Rs, ts, uv) -> np.ndarray | None:
-    A = []
-    for R, t, (u, v) in zip(Rs, ts, uv):
-        P = np.hstack([R, t[:, None]])
-        A.append(u * P[2] - P[0])
-        A.append(v * P[2] - P[1])
-    _, _, Vt = np.linalg.svd(np.array(A))
-    X = Vt[-1]
+    """Multi-view DLT point (3,) of observations with poses (Rs, ts) and normalised coordinates uv."""
+    X = np.linalg.svd(_dlt_rows(np.asarray(Rs), np.asarray(ts), np.asarray(uv)).reshape(-1, 4))[2][-1]
     if abs(X[3]) < 1e-12:
         return None
     return X[:3] / X[3]
