@@ -102,12 +102,13 @@ class SfmOptions:
     max_tries_per_image: int = 2
     local_ba_images: int = 6
     global_ba_growth: float = 1.2  # global BA when the model grew by this factor
-    ba_loss_scale: float = 1.0
+    ba_loss_scale: float = 0.3  # Cauchy scale (px): 1 px let inexact matches bias temple rotations by 0.2°
     ba_max_iterations: int = 50  # global bundle adjustment
     local_ba_max_iterations: int = 10
     refine_focal: bool = True
     refine_extra: bool = True  # distortion parameters
-    refine_principal_point: bool = True  # in the final bundle adjustment only
+    refine_principal_point: bool = True  # in the final bundle adjustment only ...
+    max_principal_point_shift: float = 0.05  # ... and kept only if it moved less than this × the image size
     fix_intrinsics: bool = False
     min_model_size: int = 3
     max_models: int = 10

@@ -18,6 +18,7 @@ from recon.camera.projection import EXTRA_PARAMS, FOCAL_PARAMS, param_map, proje
 from recon.config import SfmOptions
 from recon.features.verify import CALIBRATED, PLANAR, UNCALIBRATED
 from recon.sfm.ba import BAOptions, BAProblem, solve
+from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import Tracks, build_tracks
 
 
@@ -197,12 +198,13 @@ class IncrementalMapper:
         return sorted(ranked, reverse=True)
 
     def _register(self, model: Model, image: int) -> bool:
+        """PnP on the 2D-3D matches; where that fails, the structure-less fallback."""
         tr = self.tracks.of_keypoint[image]
         kps = np.nonzero(tr >= 0)[0]
         kps = kps[[int(tr[k]) in model.points for k in kps]]
         if len(kps) < self.opt.abs_pose_min_inliers:
-            self.failures[image] = f"only {len(kps)} triangulated points visible (need {self.opt.abs_pose_min_inliers})"
-            return False
+            reason = f"only {len(kps)} triangulated points visible (need {self.opt.abs_pose_min_inliers})"
+            return self._register_structureless(model, image, kps, reason)
         X = np.stack([model.points[int(tr[k])] for k in kps])
         uv = self._normalised(model, image, kps)
         focal = model.unified[self.data.image_camera[image], :2].mean()
@@ -211,13 +213,55 @@ class IncrementalMapper:
             confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
         n_inl = 0 if inliers is None else len(inliers)
         if not ok or n_inl < self.opt.abs_pose_min_inliers or n_inl < self.opt.abs_pose_min_inlier_ratio * len(kps):
-            self.failures[image] = f"pose from {len(kps)} 2D-3D matches has only {n_inl} inliers"
-            return False
+            reason = f"pose from {len(kps)} 2D-3D matches has only {n_inl} inliers"
+            return self._register_structureless(model, image, kps, reason)
         inl = inliers.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], np.eye(3), None, rvec, tvec)
         model.R[image] = cv2.Rodrigues(rvec)[0]
         model.t[image] = tvec.ravel()
-        # attach the observations of already triangulated tracks
+        self._attach_observations(model, image, kps)
+        return True
+
+    def _register_structureless(self, model: Model, image: int, kps: np.ndarray, reason: str) -> bool:
+        """Pose from the verified matches with registered images (``recon.sfm.structureless``)."""
+        pairs = []
+        for other in model.R:
+            g = self.data.geometries.get((min(image, other), max(image, other)))
+            if g is not None and len(g.inliers):
+                k_new, k_reg = (g.inliers[:, 0], g.inliers[:, 1]) if image < other else (g.inliers[:, 1], g.inliers[:, 0])
+                pairs.append((other, k_new.astype(int), k_reg.astype(int)))
+        if not pairs:
+            self.failures[image] = reason
+            return False
+        tr = self.tracks.of_keypoint[image]
+        reference = max(pairs, key=lambda p: len(p[1]))[0]
+        c = Correspondences(
+            X=np.stack([model.points[int(tr[k])] for k in kps]) if len(kps) else np.zeros((0, 3)),
+            uv=self._normalised(model, image, kps) if len(kps) else np.zeros((0, 2)),
+            R=np.concatenate([np.repeat(model.R[o][None], len(kn), 0) for o, kn, _ in pairs]),
+            t=np.concatenate([np.repeat(model.t[o][None], len(kn), 0) for o, kn, _ in pairs]),
+            x_new=np.concatenate([self._normalised(model, image, kn) for _, kn, _ in pairs]),
+            x_reg=np.concatenate([self._normalised(model, o, kr) for o, _, kr in pairs]),
+            image=np.concatenate([np.full(len(kn), o) for o, kn, _ in pairs]),
+        )
+        focal = model.unified[self.data.image_camera[image], :2].mean()
+        pose = register_structureless(c, reference, model.R[reference], model.t[reference], focal,
+                                      self.opt.abs_pose_max_error, self.opt.max_reproj_error)
+        # as many inliers as PnP needs, half of them fixing the one unknown the rotation leaves
+        need = self.opt.abs_pose_min_inliers
+        if pose is None or pose.scale_support < need / 2 or pose.inliers_2d.sum() + pose.inliers_3d.sum() < need:
+            support = 0 if pose is None else pose.scale_support
+            self.failures[image] = (f"{reason}; from 2D-2D matches with {len(pairs)} registered images, only "
+                                    f"{support} correspondences fix its distance (need {need / 2:.0f})")
+            return False
+        model.R[image], model.t[image] = pose.R, pose.t
+        self._attach_observations(model, image, kps)
+        self.log.info(f"[sfm] image {image} registered from 2D-2D matches ({reason})")
+        return True
+
+    def _attach_observations(self, model: Model, image: int, kps: np.ndarray) -> None:
+        """Activate the new image's observations of triangulated tracks that its pose agrees with."""
+        tr = self.tracks.of_keypoint[image]
         for k in kps:
             track = int(tr[k])
             el = self.tracks.elements[track]
@@ -226,7 +270,6 @@ class IncrementalMapper:
             if err[0] < self.opt.max_reproj_error and depth[0] > 0:
                 model.active[track][pos] = True
         self.failures.pop(image, None)
-        return True
 
     def _triangulate_image(self, model: Model, image: int) -> int:
         tr = self.tracks.of_keypoint[image]
@@ -377,8 +420,24 @@ class IncrementalMapper:
         for _ in range(2):
             self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
             self._retriangulate(model)
-        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, final=True)
+        self._final_bundle_adjustment(model, fixed)
         return model
+
+    def _final_bundle_adjustment(self, model: Model, fixed: set[int]) -> None:
+        """Global BA with the principal point free, kept only where the principal point stays within
+        ``max_principal_point_shift`` of the image size — else the BA is redone with it fixed. (The
+        temple's true principal point is 3 % off centre and found; a drift far beyond what real
+        cameras have means it was not observable.)"""
+        before = (model.unified.copy(), dict(model.R), dict(model.t), dict(model.points),
+                  {p: a.copy() for p, a in model.active.items()})
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, final=True)
+        size = 2 * before[0][:, 2:4].max(axis=1)  # the image size, about twice the initial principal point
+        shift = np.linalg.norm(model.unified[:, 2:4] - before[0][:, 2:4], axis=1)
+        if np.all(shift <= self.opt.max_principal_point_shift * size):
+            return
+        self.log.info(f"[sfm] principal point moved {shift.max():.1f} px: kept fixed in the final BA")
+        model.unified, model.R, model.t, model.points, model.active = before
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
 
     def _local_window(self, model: Model, image: int) -> set[int]:
         """The new image and the registered images sharing most triangulated points with it."""

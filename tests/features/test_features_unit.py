@@ -11,6 +11,7 @@ from recon.features import pairs as pairs_mod
 from recon.features.extract import quantise_descriptors, sift_features
 from recon.features.match import match_descriptors
 from recon.features.verify import (
+    epipole_inside,
     CALIBRATED, PANORAMIC, PLANAR, UNCALIBRATED, self_calibrate_focal, verify_matches,
 )
 from recon.geometry import quat_to_rotmat, rotation_angle_deg, skew
@@ -187,3 +188,17 @@ def test_retrieval_finds_images_that_share_descriptors():
             sets.append(np.minimum(255, np.round(d / np.linalg.norm(d, axis=1, keepdims=True) * 512)).astype(np.uint8))
     pairs = pairs_mod.retrieval_pairs(sets, k=2, vocab_size=16)
     assert all(i // 3 == j // 3 for i, j in pairs) and len(pairs) == 9
+
+
+def test_epipole_inside_the_image_means_forward_motion():
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    Ki = np.linalg.inv(K)
+
+    def F(R, t):
+        return Ki.T @ skew(t) @ R @ Ki
+
+    size = (640, 480)
+    forward = F(Rotation.from_euler("y", 3, degrees=True).as_matrix(), np.array([0.05, 0.0, 1.0]))
+    sideways = F(Rotation.from_euler("y", 10, degrees=True).as_matrix(), np.array([1.0, 0.05, 0.1]))
+    assert epipole_inside(forward, size, size, 0.5)
+    assert not epipole_inside(sideways, size, size, 0.5)

@@ -39,22 +39,27 @@ def test_sfm_with_unknown_focal_against_ground_truth(data_dir, pipeline_runs, na
 
 
 def test_sfm_with_known_intrinsics(data_dir, pipeline_runs):
-    # measured: AUC@5 93.2, median rotation error 0.16° (issue #4 asks for 95 and 0.1°: not reached yet)
     name = "temple_sparse_ring"
     ws = pipeline_runs(_images(data_dir, name), name + "_known_K_fixed", camera_model="PINHOLE", camera_params=TEMPLE_K,
                        overrides=["sfm.fix_intrinsics=true"])
     metrics = evaluate_poses(read_colmap_poses(ws.root / "sparse" / "0"), read_gt_poses(_gt_path(data_dir, name)))
     assert metrics["n_registered"] == 16
-    assert metrics["auc5"] >= 90 and metrics["rot_err_deg_median"] <= 0.25, metrics
+    assert metrics["auc5"] >= 95 and metrics["rot_err_deg_median"] <= 0.1, metrics
     assert _summary(ws)["mean_reprojection_error"] <= 0.6
 
 
 def test_sceaux(data_dir, pipeline_runs):
-    # measured: 10 of 11 (100_7110.JPG, matched to only three neighbours, gets 20 PnP inliers of 52);
-    # issue #4 asks for all 11, which COLMAP's mapper reaches on the same database
+    # 100_7110.JPG sees too few triangulated points for PnP: it registers from its 2D-2D matches
     ws = pipeline_runs(_images(data_dir, "sceaux_castle"), "sceaux_castle")
     counts = _summary(ws)
-    assert counts["registered"] >= 10 and counts["models"] == 1 and counts["mean_reprojection_error"] <= 0.6
+    assert counts["registered"] == 11 and counts["models"] == 1 and counts["mean_reprojection_error"] <= 0.6
+
+
+def test_lund_street_in_one_model(data_dir, pipeline_runs):
+    # forward motion along a street of repeated façades (COLMAP registers 2 of 29 in the issue)
+    ws = pipeline_runs(_images(data_dir, "lund_street"), "lund_street")
+    counts = _summary(ws)
+    assert counts["registered"] == 29 and counts["models"] == 1 and counts["mean_reprojection_error"] <= 0.6
 
 
 def test_pycolmap_reads_our_model_with_our_statistics(data_dir, pipeline_runs):

@@ -11,7 +11,8 @@ from recon.config import SfmOptions
 from recon.eval.poses import evaluate_poses, pose_auc, umeyama
 from recon.io.database import TwoViewGeometry
 from recon.sfm.ba import BAProblem, solve
-from recon.sfm.mapper import IncrementalMapper, SfmInput, _dlt
+from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, _dlt
+from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import build_tracks
 
 
@@ -126,6 +127,48 @@ def test_disconnected_images_give_two_models():
     data.geometries = {k: g for k, g in data.geometries.items() if (k[0] <= 4) == (k[1] <= 4)}
     result = IncrementalMapper(data, SfmOptions()).run()
     assert sorted(len(m.R) for m in result.models) == [5, 5]
+
+
+def test_triangulation_ignores_observations_joined_by_a_wrong_match():
+    X, R, t, unified = ring_scene(6, 1)
+    unified = unified.copy()
+    unified[4] = 0.0
+    pix = np.stack([project((R[i] @ X[0] + t[i])[None], unified)[0] for i in range(6)])
+    pix[4:] += [[60.0, -25.0], [-40.0, 30.0]]  # the last two observations belong to another point
+    track = {(i, i + 1): np.array([[0, 0]], np.uint32) for i in range(5)}
+    data = SfmInput([p[None] for p in pix], np.zeros(6, int), [2], unified[None], {})
+    mapper = IncrementalMapper(data, SfmOptions(min_tri_angle_deg=1.0))
+    mapper.tracks = build_tracks([1] * 6, track)
+    model = Model(unified[None].copy(), R={i: R[i] for i in range(6)}, t={i: t[i] for i in range(6)})
+    assert mapper._triangulate(model, 0)
+    np.testing.assert_allclose(model.points[0], X[0], atol=1e-6)
+    assert model.active[0].tolist() == [True] * 4 + [False] * 2
+
+
+def test_structureless_registration_from_2d2d_matches_only():
+    X, R, t, unified = ring_scene(4, 400, seed=3)
+    rng = np.random.default_rng(4)
+
+    def normalised(i, pts):
+        Xc = pts @ R[i].T + t[i]
+        return Xc[:, :2] / Xc[:, 2:] + rng.normal(0, 0.3 / 800, (len(pts), 2))
+
+    new, regs = 3, (1, 2)
+    seen = [rng.choice(len(X), 150, replace=False) for _ in regs]
+    c = Correspondences(
+        X=np.zeros((0, 3)), uv=np.zeros((0, 2)),
+        R=np.concatenate([np.repeat(R[o][None], 150, 0) for o in regs]),
+        t=np.concatenate([np.repeat(t[o][None], 150, 0) for o in regs]),
+        x_new=np.concatenate([normalised(new, X[s]) for s in seen]),
+        x_reg=np.concatenate([normalised(o, X[s]) for o, s in zip(regs, seen)]),
+        image=np.repeat(regs, 150))
+    c.x_new[::10] += 0.05  # 10 % wrong matches
+    pose = register_structureless(c, 2, R[2], t[2], 800.0, 12.0, 4.0)
+    assert pose is not None and pose.scale_support > 100
+    angle = np.degrees(Rotation.from_matrix(pose.R @ R[new].T).magnitude())
+    centre, true_centre = -pose.R.T @ pose.t, -R[new].T @ t[new]
+    assert angle < 0.05 and np.linalg.norm(centre - true_centre) < 0.01 * np.linalg.norm(true_centre)
+    assert not pose.inliers_2d[::10].any()
 
 
 def test_pose_metrics():
