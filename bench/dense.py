@@ -1,6 +1,7 @@
 """Dense reconstruction: recon's default preset from the sparse model to the fused cloud, measured.
 
     python bench/dense.py [--datasets fountain_p11_small,temple_sparse_ring] [--synthetic object]
+                          [--set dense.method=sgbm ...]
 
 Per real dataset (in ``$RECON_DATA`` or ``../shared/datasets``): our SfM, then the dense and fusion
 stages, timed (wall, peak memory of the driver and of the workers), the fused point count, and
@@ -86,7 +87,7 @@ def colmap_fusion(ws, out: Path) -> np.ndarray:
     return read_point_cloud(out / "fused.ply").points
 
 
-def real(name: str, root: Path, tmp: Path) -> None:
+def real(name: str, root: Path, tmp: Path, overrides=()) -> None:
     from recon.eval.cloud import evaluate_cloud
     from recon.io.ply import read_point_cloud
 
@@ -94,7 +95,7 @@ def real(name: str, root: Path, tmp: Path) -> None:
     images = base / "images" if (base / "images").is_dir() else base
     ws, _ = run_stages(images, tmp / name, "sfm")
     t0 = time.perf_counter()
-    ws, stages = run_stages(images, tmp / name, "fusion")
+    ws, stages = run_stages(images, tmp / name, "fusion", overrides)
     wall = time.perf_counter() - t0
     cloud = read_point_cloud(ws.root / "dense" / "fused.ply")
     dense, fusion = stages["dense"], stages["fusion"]
@@ -122,13 +123,13 @@ def real(name: str, root: Path, tmp: Path) -> None:
         print(f"  temple: {100 * inside.mean():.1f} % of fused points inside the README bounding box (+5 %)")
 
 
-def synthetic(name: str, tmp: Path) -> None:
+def synthetic(name: str, tmp: Path, overrides=()) -> None:
     from datasets.synthetic import write_scene
 
     scene = write_scene(name, tmp / f"synthetic_{name}")
     extent = json.loads((scene / "scene.json").read_text())["extent_m"]
     t0 = time.perf_counter()
-    ws, stages = run_stages(scene / "images", tmp / f"ws_{name}", "export")
+    ws, stages = run_stages(scene / "images", tmp / f"ws_{name}", "export", overrides)
     wall = time.perf_counter() - t0
     import trimesh
 
@@ -159,16 +160,20 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", default="fountain_p11_small,temple_sparse_ring")
     parser.add_argument("--synthetic", default="object,building")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="preset overrides for the dense side, e.g. dense.method=sgbm")
     args = parser.parse_args()
+    if args.set:
+        print("overrides:", " ".join(args.set))
     root = shared_datasets_dir()
     with tempfile.TemporaryDirectory() as tmp:
         for name in filter(None, args.synthetic.split(",")):
-            synthetic(name, Path(tmp))
+            synthetic(name, Path(tmp), args.set)
         for name in filter(None, args.datasets.split(",")):
             if root is None:
                 print("shared datasets not found: set RECON_DATA")
                 return 1
-            real(name, root, Path(tmp))
+            real(name, root, Path(tmp), args.set)
     cv2.destroyAllWindows()
     return 0
 

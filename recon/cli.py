@@ -128,6 +128,18 @@ def build_parser() -> argparse.ArgumentParser:
                       help="default: the mesh if there is one, else the fused cloud, else the sparse model")
     view.add_argument("--screenshot", type=Path, metavar="FILE.png", help="render offscreen into this file")
 
+    exp = sub.add_parser(
+        "export", help="write a workspace's model, cloud or mesh in another format",
+        description="colmap: OUT/sparse/ (binary, or --text) of sparse/0; ply: OUT/fused.ply (or OUT/sparse.ply "
+                    "without a dense run); glb, obj: OUT/mesh.glb|obj from mesh/mesh.ply; nerfstudio: "
+                    "OUT/transforms.json with the registered images undistorted into OUT/images/.")
+    exp.add_argument("workspace", type=Path)
+    exp.add_argument("--format", required=True, choices=("colmap", "ply", "glb", "obj", "nerfstudio"))
+    exp.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_DIR")
+    exp.add_argument("--text", action="store_true", help="colmap: text files instead of binary")
+    exp.add_argument("--max-size", type=int, default=0,
+                     help="nerfstudio: longest image side in pixels (default: the original size)")
+
     merge = sub.add_parser(
         "merge", help="register several point clouds to each other and merge them",
         description="Pairwise global registration (FPFH + RANSAC) and ICP, then a multi-way pose graph "
@@ -210,6 +222,16 @@ def _cmd_view(args) -> int:
     what = show(ws, args.what, args.screenshot)
     if args.screenshot:
         print(f"rendered the {what} into {args.screenshot}")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from recon.export import export
+    from recon.workspace import Workspace
+
+    Workspace(args.workspace).require()
+    files = export(args.workspace, args.format, args.output, text=args.text, max_size=args.max_size)
+    print(f"exported {args.format}: {len(files)} files in {args.output}")
     return 0
 
 
@@ -539,6 +561,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_report(args)
         if args.command == "view":
             return _cmd_view(args)
+        if args.command == "export":
+            return _cmd_export(args)
         if args.command == "merge":
             return _cmd_merge(args)
         if args.command == "check-colmap":

@@ -116,15 +116,16 @@ class SfmOptions:
 
 @dataclass
 class DenseOptions:
-    """Depth maps by multi-view plane sweep (recon.mvs.planesweep)."""
+    """Depth maps: multi-view plane sweep (recon.mvs.planesweep) or rectified-pair SGBM (recon.mvs.sgbm)."""
 
-    method: str = "planesweep"
+    method: str = "planesweep"   # planesweep | sgbm
     max_image_size: int = 1600   # undistorted images: longest side in pixels
-    num_sources: int = 4         # source views per reference
-    window: int = 7              # NCC window (px)
+    num_sources: int = 4         # source views per reference (sgbm: one rectified pair each)
+    window: int = 7              # planesweep: NCC window (px)
     pixels_per_depth: float = 1.0
     max_depths: int = 192
     min_ncc: float = 0.4
+    block_size: int = 5          # sgbm: matching window (px)
 
 
 @dataclass

@@ -2,8 +2,9 @@
 
 Workspace layout (COLMAP's dense layout where it has one):
     dense/images/NAME.png                          undistorted PINHOLE images at the dense size
-    dense/stereo/depth_maps/IMAGE.photometric.bin  plane-sweep depth (COLMAP's name and array format, 0 = none)
-    dense/stereo/confidence/IMAGE.ncc.bin          NCC of the chosen depth
+    dense/stereo/depth_maps/IMAGE.photometric.bin  depth (COLMAP's name and array format, 0 = none)
+    dense/stereo/confidence/IMAGE.ncc.bin          confidence: NCC of the chosen depth (planesweep), or the
+                                                   fraction of pairs agreeing with the median (sgbm)
     dense/views.json                               cameras, sources and depth ranges per view
     dense/fused.ply                                fused cloud (colours, normals, supporting views)
 """
@@ -42,9 +43,14 @@ def _confidence_path(ws, name: str) -> Path:
     return dense_dir(ws) / "stereo" / "confidence" / f"{name}.ncc.bin"
 
 
-def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray]:
-    """One reference view's depth map, in a worker: reads its images, runs the plane sweep."""
+METHODS = ("planesweep", "sgbm")
+
+
+def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray, str]:
+    """One reference view's depth map, in a worker: reads its images, runs SGBM or the plane sweep
+    (also for an sgbm view that has no source close enough); returns (depth, confidence, method)."""
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
+    from recon.mvs.sgbm import SgbmOptions, sgbm_depth
 
     def gray(path):
         img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
@@ -54,8 +60,12 @@ def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray]:
 
     sources = [(gray(s["image"]), np.array(s["K"]), np.array(s["R_rel"]), np.array(s["t_rel"]))
                for s in job["sources"]]
-    return plane_sweep(gray(job["image"]), np.array(job["K"]), sources, tuple(job["depth_range"]),
-                       PlaneSweepOptions(**job["options"]))
+    ref, K, depth_range = gray(job["image"]), np.array(job["K"]), tuple(job["depth_range"])
+    if job["method"] == "sgbm":
+        result = sgbm_depth(ref, K, sources, depth_range, SgbmOptions(**job["sgbm"]))
+        if result is not None:
+            return (*result, "sgbm")
+    return (*plane_sweep(ref, K, sources, depth_range, PlaneSweepOptions(**job["planesweep"])), "planesweep")
 
 
 def run(ctx) -> dict:
@@ -64,8 +74,8 @@ def run(ctx) -> dict:
     from recon.mvs.views import load_views, select_sources
 
     ws, opts = ctx.workspace, ctx.options.dense
-    if opts.method != "planesweep":
-        raise ReconError(f"dense.method {opts.method!r}: only 'planesweep' is built")
+    if opts.method not in METHODS:
+        raise ReconError(f"dense.method {opts.method!r}: one of {', '.join(METHODS)}")
     model = ws.root / "sparse" / "0"
     if not model.is_dir():
         raise ReconError(f"{model}: no sparse model to densify")
@@ -93,9 +103,12 @@ def run(ctx) -> dict:
             srcs.append({"image": str(image_dir / f"{Path(src.name).stem}.png"), "K": src.K.tolist(),
                          "R_rel": R_rel.tolist(), "t_rel": (src.t - R_rel @ v.t).tolist()})
         jobs.append({"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
-                     "sources": srcs, "depth_range": list(v.depth_range), "options": sweep})
+                     "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
+                     "planesweep": sweep, "sgbm": {"block_size": opts.block_size}})
     bar = ctx.progress(len(jobs), "depth maps")
-    for job, (depth, ncc) in ctx.executor.map_unordered(_depth_unit, jobs):
+    computed_by = {}  # depth maps of this run per method (sgbm views without a close source: plane sweep)
+    for job, (depth, ncc, method) in ctx.executor.map_unordered(_depth_unit, jobs):
+        computed_by[method] = computed_by.get(method, 0) + 1
         write_colmap_array(_confidence_path(ws, job["name"]), ncc)
         write_colmap_array(_depth_path(ws, job["name"]), np.where(np.isfinite(depth), depth, 0))  # last: marks done
         bar.update(1)
@@ -104,6 +117,7 @@ def run(ctx) -> dict:
              if _depth_path(ws, v.name).exists()]
     return {"views": len(views), "depth_maps": len(valid),
             "mean_valid_fraction": round(float(np.mean(valid)), 3) if valid else 0.0,
+            "computed_by": computed_by,
             "image_size": [views[0].width, views[0].height] if views else None}
 
 

@@ -48,10 +48,14 @@ def test_ply_obj_glb_round_trip(tmp_path):
     assert np.allclose(back.points, cloud.points, atol=1e-6) and (back.colors == 7).all()
 
 
-def test_plane_sweep_depth_with_true_cameras(synthetic_scene):
-    """Per view, at least 80 % of the textured pixels with ground truth are within 1 % of the true depth."""
+@pytest.mark.parametrize("method, good_fraction", [("planesweep", 0.8), ("sgbm", 0.6)])
+def test_depth_maps_with_true_cameras(synthetic_scene, method, good_fraction):
+    """Per view, the share of textured pixels with ground truth that are within 1 % of the true depth
+    (measured: plane sweep 0.94–0.96; SGBM 0.69–0.71, its pairs 30° apart exceed its disparity range
+    here), and of the pixels with a depth, at least 90 % are within 1 % (measured: 94–97 %)."""
     from datasets.synthetic import load_views
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
+    from recon.mvs.sgbm import SgbmOptions, sgbm_depth
 
     scene = synthetic_scene("object", 8)
     views = load_views(scene)
@@ -65,14 +69,20 @@ def test_plane_sweep_depth_with_true_cameras(synthetic_scene):
             sources.append((gray[src.name], src.K, R_rel, src.t - R_rel @ ref.t))
         gt = read_pfm(scene / "gt" / "depth" / (ref.name[:-4] + ".pfm"))
         finite = gt[np.isfinite(gt)]
-        depth, ncc = plane_sweep(gray[ref.name], ref.K, sources, (0.8 * finite.min(), 1.2 * finite.max()),
-                                 PlaneSweepOptions())
+        depth_range = (0.8 * finite.min(), 1.2 * finite.max())
+        if method == "sgbm":
+            depth, confidence = sgbm_depth(gray[ref.name], ref.K, sources, depth_range, SgbmOptions())
+        else:
+            depth, confidence = plane_sweep(gray[ref.name], ref.K, sources, depth_range, PlaneSweepOptions())
+            assert (confidence[np.isfinite(depth)] >= 0.4).all()
         std = np.sqrt(np.maximum(cv2.blur(gray[ref.name] ** 2, (7, 7)) - cv2.blur(gray[ref.name], (7, 7)) ** 2, 0))
         textured = np.isfinite(gt) & (std > 1.5)
         with np.errstate(invalid="ignore"):  # inf − inf on the sky
             good = textured & np.isfinite(depth) & (np.abs(depth - gt) < 0.01 * gt)
-        assert good.sum() / textured.sum() >= 0.8, (ref.name, good.sum() / textured.sum())
-        assert (ncc[np.isfinite(depth)] >= 0.4).all()
+        assert good.sum() / textured.sum() >= good_fraction, (ref.name, good.sum() / textured.sum())
+        with np.errstate(invalid="ignore"):
+            has = np.isfinite(depth) & np.isfinite(gt)
+            assert (np.abs(depth - gt)[has] < 0.01 * gt[has]).mean() >= 0.9
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +128,38 @@ def test_exports_load(dense_run):
         assert len(mesh.faces) > 1000
     closed = trimesh.load(ws.root / "mesh" / "mesh_closed.ply", force="mesh")
     assert len(closed.faces) >= len(trimesh.load(ws.root / "mesh" / "mesh.ply", force="mesh").faces)
+
+
+def test_recon_export_formats(dense_run, tmp_path, capsys):
+    import pycolmap
+    import trimesh
+
+    _, ws = dense_run
+    for fmt in ("colmap", "ply", "glb", "obj", "nerfstudio"):
+        assert main(["export", str(ws.root), "--format", fmt, "-o", str(tmp_path / fmt)]) == 0
+    ours = pycolmap.Reconstruction(str(ws.root / "sparse" / "0"))
+    exported = pycolmap.Reconstruction(str(tmp_path / "colmap" / "sparse"))
+    assert exported.num_reg_images() == ours.num_reg_images() and exported.num_points3D() == ours.num_points3D()
+    assert len(read_point_cloud(tmp_path / "ply" / "fused.ply").points) == len(
+        read_point_cloud(ws.root / "dense" / "fused.ply").points)
+    for fmt in ("glb", "obj"):
+        assert len(trimesh.load(tmp_path / fmt / f"mesh.{fmt}", force="mesh").faces) > 1000
+    # nerfstudio: OpenGL camera-to-world — the centre, and −z looking along the camera's +z
+    record = json.loads((tmp_path / "nerfstudio" / "transforms.json").read_text())
+    assert len(record["frames"]) == ours.num_reg_images()
+    by_name = {im.name.rsplit(".", 1)[0]: im for im in ours.images.values()}
+    for frame in record["frames"]:
+        image = by_name[frame["file_path"][len("images/"):-len(".png")]]
+        c2w = np.array(frame["transform_matrix"])
+        pose = image.cam_from_world()
+        R, t = pose.rotation.matrix(), np.asarray(pose.translation)
+        np.testing.assert_allclose(c2w[:3, 3], -R.T @ t, atol=1e-9)
+        np.testing.assert_allclose(-c2w[:3, 2], R.T @ [0, 0, 1], atol=1e-9)
+        np.testing.assert_allclose(c2w[:3, 1], R.T @ [0, -1, 0], atol=1e-9)
+        png = cv2.imread(str(tmp_path / "nerfstudio" / frame["file_path"]))
+        assert png.shape[:2] == (frame["h"], frame["w"])
+        camera = ours.cameras[image.camera_id]
+        assert frame["fl_x"] == pytest.approx(camera.focal_length_x)
 
 
 def test_dense_resumes_per_view(dense_run, tmp_path):

@@ -1,0 +1,79 @@
+"""``recon export``: a workspace's results in one format, into an output folder.
+
+    colmap      OUT/sparse/{cameras,images,points3D}.bin (``--text``: .txt) of ``sparse/0``
+    ply         OUT/fused.ply (the dense cloud), or OUT/sparse.ply (sparse points) without a dense run
+    glb | obj   OUT/mesh.glb | OUT/mesh.obj from ``mesh/mesh.ply`` (vertex colours)
+    nerfstudio  OUT/transforms.json and OUT/images/*.png: the registered images undistorted to PINHOLE
+                (longest side ≤ ``max_size`` px; 0 keeps the size), poses from ``sparse/0``
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from recon import ReconError
+
+FORMATS = ("colmap", "ply", "glb", "obj", "nerfstudio")
+
+
+def _model(root: Path):
+    import pycolmap
+
+    model = root / "sparse" / "0"
+    if not (model / "images.bin").exists():
+        raise ReconError(f"{model}: no sparse model in this workspace (run `recon sfm` first)")
+    return pycolmap.Reconstruction(str(model))
+
+
+def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 0) -> list[Path]:
+    """Write ``fmt`` of workspace ``root`` into folder ``out``; returns the files written."""
+    from recon.io.ply import PointCloud, read_mesh, write_mesh, write_ply
+
+    root, out = Path(root), Path(out)
+    if fmt not in FORMATS:
+        raise ReconError(f"export format {fmt!r}: one of {', '.join(FORMATS)}")
+    out.mkdir(parents=True, exist_ok=True)
+    if fmt == "colmap":
+        rec = _model(root)
+        tmp = out / ".sparse.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        (rec.write_text if text else rec.write_binary)(str(tmp))
+        shutil.rmtree(out / "sparse", ignore_errors=True)
+        tmp.rename(out / "sparse")
+        return sorted((out / "sparse").iterdir())
+    if fmt == "ply":
+        fused = root / "dense" / "fused.ply"
+        if fused.exists():
+            shutil.copyfile(fused, out / "fused.ply")
+            return [out / "fused.ply"]
+        rec = _model(root)
+        pts = list(rec.points3D.values())
+        write_ply(out / "sparse.ply", PointCloud(np.array([p.xyz for p in pts]),
+                                                 np.array([p.color for p in pts], np.uint8)))
+        return [out / "sparse.ply"]
+    if fmt in ("glb", "obj"):
+        source = root / "mesh" / "mesh.ply"
+        if not source.exists():
+            raise ReconError(f"{source}: no mesh in this workspace (run the pipeline through the mesh stage)")
+        mesh = read_mesh(source)
+        colors = getattr(mesh.visual, "vertex_colors", None)
+        colors = np.asarray(colors) if colors is not None and len(colors) == len(mesh.vertices) else None
+        target = out / f"mesh.{fmt}"
+        write_mesh(target, np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
+        return [target]
+    from recon.io.nerfstudio import write_transforms
+    from recon.mvs.views import load_views
+
+    from recon.workspace import Workspace
+
+    rec = _model(root)
+    views, _ = load_views(rec, Workspace(root).images_dir, out / "images", max_size)
+    frames = [{"file_path": f"images/{Path(v.name).stem}.png", "K": v.K, "R": v.R, "t": v.t,
+               "width": v.width, "height": v.height} for v in views]
+    write_transforms(out / "transforms.json", frames)
+    return [out / "transforms.json"] + [out / f["file_path"] for f in frames]
+
