@@ -1,9 +1,12 @@
 """Parallel stages with 1 and 2 workers, local process pool and Dask LocalCluster, one run.
 
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
+    python bench/scale.py --sequence N [--cluster-size C]   (cluster-split SfM only; default 200, 50)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
-executor and worker count, and the speed-up over one local worker. One local worker runs in-process
+executor and worker count, and the speed-up over one local worker; then the cluster-split SfM
+against the unsplit mapper on a synthetic N-image street sequence (``datasets/synthetic_tracks.py``):
+wall time, images registered and pose accuracy against the true cameras. One local worker runs in-process
 and is held to one thread here (OpenCV would otherwise use every core), so the ratio is one core
 against two. Each configuration runs in a fresh Python process from a fresh workspace; the sparse
 model for the dense stage is computed once and copied.
@@ -45,7 +48,46 @@ def timed(images: Path, ws: Path, stage: str, executor: str, workers: int, overr
     return float(out.strip().splitlines()[-1])
 
 
+def sequence_sfm(n_images: int, cluster_size: int, workers: int = 2) -> None:
+    """Cluster-split SfM against the unsplit mapper, same synthetic input, same process."""
+    import time
+
+    from datasets.synthetic_tracks import sequence_input
+    from recon.config import SfmOptions
+    from recon.eval.poses import evaluate_poses
+    from recon.executor import LocalExecutor
+    from recon.sfm.clusters import clustered_sfm
+    from recon.sfm.mapper import IncrementalMapper
+
+    data, R, t = sequence_input(n_images)
+    gt = {i: (R[i], t[i]) for i in range(n_images)}
+    print(f"synthetic street sequence: {n_images} images, {len(data.geometries)} pairs; "
+          f"clusters of ≤ {cluster_size} (+ 10 shared), {workers} workers")
+    print(f"{'run':<10} {'wall s':>8} {'models':>6} {'registered':>10} {'AUC@5':>6} {'rot° med':>8}")
+    rows = {}
+    for label in ("unsplit", "split"):
+        t0 = time.perf_counter()
+        if label == "split":
+            executor = LocalExecutor(workers)
+            result = clustered_sfm(data, SfmOptions(max_cluster_size=cluster_size), executor)
+            executor.close()
+        else:
+            result = IncrementalMapper(data, SfmOptions(max_cluster_size=0)).run()
+        wall = time.perf_counter() - t0
+        model = result.models[0]
+        m = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, gt)
+        rows[label] = wall
+        print(f"{label:<10} {wall:>8.1f} {len(result.models):>6} {len(model.R):>6}/{n_images:<3} {m['auc5']:>6.1f} "
+              f"{m['rot_err_deg_median']:>8.3f}", flush=True)
+    print(f"split / unsplit wall time: {rows['split'] / rows['unsplit']:.2f}")
+
+
 def main() -> int:
+    if sys.argv[1:2] == ["--sequence"]:
+        n = int(sys.argv[2]) if len(sys.argv) > 2 else 200
+        size = int(sys.argv[sys.argv.index("--cluster-size") + 1]) if "--cluster-size" in sys.argv else 50
+        sequence_sfm(n, size)
+        return 0
     if sys.argv[1:2] == ["--one"]:
         images, ws, stage, executor, workers, *overrides = sys.argv[2:]
         print(stage_time(Path(images), Path(ws), stage, executor, int(workers), overrides))
@@ -71,7 +113,7 @@ def main() -> int:
                 seconds = timed(images, ws, stage, executor, workers, dense)
                 reference = reference or seconds
                 print(f"{stage:<10} {executor:<9} {workers:>7} {seconds:>8.1f} {reference / seconds:>8.2f}×", flush=True)
-    print("cluster-split SfM of large scenes: not built (see the scale-out issue)")
+    sequence_sfm(200, 50)
     return 0
 
 

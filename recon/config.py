@@ -112,6 +112,8 @@ class SfmOptions:
     fix_intrinsics: bool = False
     min_model_size: int = 3
     max_models: int = 10
+    max_cluster_size: int = 300  # more images than this: overlapping clusters, in parallel, merged (0: never)
+    cluster_overlap: int = 10    # images each cluster shares with its neighbours
 
 
 @dataclass

@@ -16,29 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from recon import ReconError
-from recon.geometry import rotation_angle_deg
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(s, R, t) minimising Σ |dst - (s R src + t)|²."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var = (a**2).sum() / len(src)
-    s = float(np.trace(np.diag(S) @ D) / var) if var > 0 else 1.0
-    return s, R, mu_d - s * R @ mu_s
-
-
-def chordal_mean(rotations: list[np.ndarray]) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(np.sum(rotations, axis=0))
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        R = U @ np.diag([1, 1, -1]) @ Vt
-    return R
+from recon.geometry import chordal_mean, rotation_angle_deg, umeyama
 
 
 def pose_auc(errors: np.ndarray, thresholds=(1, 5, 10)) -> list[float]:

@@ -150,7 +150,10 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     cols = _observation_columns(p, pose_col, intr_col, intr_k, n_c)
     d = cols.shape[1]
     opc = pt_col[op]
-    groups = _groups_by_track_length(opc)
+    # the reduced camera system only needs the observations with a variable camera column (in a
+    # local BA most observations of a point are in fixed images: they count in V, not in S)
+    touches_camera = (pose_col[oi] >= 0) | (intr_k[oc] > 0)
+    groups = _groups_by_track_length(np.where(touches_camera, opc, -1))
     k_max = d - 6
     maps = np.zeros((n_cam, 8, k_max))
     for c in range(n_cam):

@@ -417,11 +417,23 @@ class IncrementalMapper:
             else:
                 self._bundle_adjust(model, self._local_window(model, image), refine_intrinsics=False, fixed=fixed)
             tries.clear()  # the model grew: images that failed may register now
+        self._finish(model, fixed)
+        return model
+
+    def refine_merged(self, model: Model) -> None:
+        """A model assembled from refined poses (merged clusters): triangulate every track, one global
+        BA, retriangulate, and the final BA."""
+        fixed = {min(model.R)}
+        self._retriangulate(model)
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
+        self._retriangulate(model)
+        self._final_bundle_adjustment(model, fixed)
+
+    def _finish(self, model: Model, fixed: set[int]) -> None:
         for _ in range(2):
             self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
             self._retriangulate(model)
         self._final_bundle_adjustment(model, fixed)
-        return model
 
     def _final_bundle_adjustment(self, model: Model, fixed: set[int]) -> None:
         """Global BA with the principal point free, kept only where the principal point stays within

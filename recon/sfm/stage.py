@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 
 from recon.camera.projection import from_unified, to_unified
+from recon.sfm.clusters import clustered_sfm
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 from recon.workspace import Workspace
 
@@ -83,10 +84,12 @@ def run(ctx) -> dict:
     ws, opts = ctx.workspace, ctx.options.sfm
     with ws.database() as db:
         data, images, cameras = load_input(db)
-    bar = ctx.progress(len(images), "sfm")
-    mapper = IncrementalMapper(data, opts, ctx.log, progress=lambda n: bar.update(1))
-    result = mapper.run()
-    bar.close()
+    if opts.max_cluster_size and len(images) > opts.max_cluster_size:
+        result = clustered_sfm(data, opts, ctx.executor, ctx.log)
+    else:
+        bar = ctx.progress(len(images), "sfm")
+        result = IncrementalMapper(data, opts, ctx.log, progress=lambda n: bar.update(1)).run()
+        bar.close()
     sparse = ws.root / "sparse"
     tmp = ws.root / ".sparse.tmp"
     shutil.rmtree(tmp, ignore_errors=True)

@@ -191,3 +191,31 @@ def test_pose_metrics():
     del est["3"]
     m = evaluate_poses(est, gt)
     assert m["n_registered"] == 5 and m["unregistered"] == ["3"] and m["auc10"] < 70
+
+
+def test_view_graph_split_gives_overlapping_clusters_of_bounded_size():
+    from recon.sfm.clusters import split_view_graph
+
+    n = 40
+    weights = {(i, j): 100.0 / (j - i) for i in range(n) for j in range(i + 1, min(n, i + 5))}
+    clusters = split_view_graph(n, weights, max_size=12, overlap=3)
+    assert set().union(*map(set, clusters)) == set(range(n))
+    assert all(len(c) <= 15 for c in clusters) and len(clusters) >= 4
+    # a sequence is cut into runs of consecutive images, each sharing images with a neighbour
+    for a, b in zip(clusters, clusters[1:]):
+        assert set(a) & set(b)
+
+
+def test_cluster_split_sfm_matches_the_unsplit_run():
+    from datasets.synthetic_tracks import sequence_input
+    from recon.executor import LocalExecutor
+    from recon.sfm.clusters import clustered_sfm
+
+    data, R, t = sequence_input(36)
+    gt = {i: (R[i], t[i]) for i in range(36)}
+    executor = LocalExecutor(1)
+    result = clustered_sfm(data, SfmOptions(max_cluster_size=14, cluster_overlap=4), executor)
+    model = result.models[0]
+    assert len(model.R) == 36 and not result.unregistered
+    metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, gt)
+    assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
