@@ -25,7 +25,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -174,7 +173,6 @@ def main() -> int:
                 print("shared datasets not found: set RECON_DATA")
                 return 1
             real(name, root, Path(tmp), args.set)
-    cv2.destroyAllWindows()
     return 0
 
 
