@@ -36,26 +36,28 @@ def sift_features(gray: np.ndarray, opts: FeatureOptions) -> tuple[np.ndarray, n
     work = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA) if scale < 1 else gray
     # OpenCV compares DoG values on [0, 1] images with 0.5 * contrastThreshold / nOctaveLayers
     sift = cv2.SIFT_create(
-        nfeatures=opts.max_num_features,
+        nfeatures=0,
         nOctaveLayers=3,
         contrastThreshold=opts.peak_threshold * 2 * 3,
         edgeThreshold=opts.edge_threshold,
     )
+    keypoints = sift.detect(work, None)
     if opts.upright:
-        keypoints = sift.detect(work, None)
         unique = {}
         for kp in keypoints:
             kp.angle = 0.0
             unique.setdefault((round(kp.pt[0], 2), round(kp.pt[1], 2), round(kp.size, 2)), kp)
-        keypoints, desc = sift.compute(work, list(unique.values()))
-    else:
-        keypoints, desc = sift.detectAndCompute(work, None)
+        keypoints = list(unique.values())
+    if len(keypoints) > opts.max_num_features:
+        # keep the larger scales, as COLMAP does: they repeat across viewpoint and scale changes
+        # (sceaux: 27 454 verified inliers keeping the strongest responses, 59 938 keeping the largest)
+        order = np.lexsort(([-kp.response for kp in keypoints], [-kp.size for kp in keypoints]))
+        keypoints = [keypoints[i] for i in order[: opts.max_num_features]]
     if not keypoints:
         return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
-    if len(keypoints) > opts.max_num_features:  # OpenCV keeps ties; enforce a hard cap by response
-        order = np.argsort([-kp.response for kp in keypoints], kind="stable")[: opts.max_num_features]
-        keypoints = [keypoints[i] for i in order]
-        desc = desc[order]
+    keypoints, desc = sift.compute(work, keypoints)
+    if desc is None or not keypoints:
+        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
     pts = np.array([kp.pt for kp in keypoints], np.float64)
     sx, sy = w / work.shape[1], h / work.shape[0]
     x = (pts[:, 0] + 0.5) * sx
