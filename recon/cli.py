@@ -10,6 +10,7 @@ import traceback
 from pathlib import Path
 
 from recon import ReconError, __version__
+from recon.export import FORMATS as EXPORT_FORMATS
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -134,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "without a dense run); glb, obj: OUT/mesh.glb|obj from mesh/mesh.ply; nerfstudio: "
                     "OUT/transforms.json with the registered images undistorted into OUT/images/.")
     exp.add_argument("workspace", type=Path)
-    exp.add_argument("--format", required=True, choices=("colmap", "ply", "glb", "obj", "nerfstudio"))
+    exp.add_argument("--format", required=True, choices=EXPORT_FORMATS)
     exp.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_DIR")
     exp.add_argument("--text", action="store_true", help="colmap: text files instead of binary")
     exp.add_argument("--max-size", type=int, default=0,
