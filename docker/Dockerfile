@@ -21,6 +21,7 @@ RUN apt-get update \
  && useradd --create-home --uid 1000 recon
 COPY --from=build /opt/recon /opt/recon
 COPY pipelines /opt/recon/pipelines
+COPY docker/dask.yaml /etc/dask/dask.yaml
 ENV PATH=/opt/recon/bin:$PATH \
     RECON_PRESETS=/opt/recon/pipelines \
     VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow \

@@ -239,23 +239,21 @@ def _cmd_export(args) -> int:
 def _cmd_merge(args) -> int:
     import numpy as np
 
+    from recon.geometry.cloud import concatenate, transformed
     from recon.io.atomic import write_json
-    from recon.io.ply import PointCloud, read_point_cloud, write_ply
-    from recon.registration import apply, merge_clouds
+    from recon.io.ply import read_point_cloud, write_ply
+    from recon.registration import merge_clouds
 
     if len(args.clouds) < 2:
         raise ReconError("recon merge needs at least two clouds")
     clouds = [read_point_cloud(p) for p in args.clouds]
     transforms = merge_clouds([c.points for c in clouds], args.voxel, args.with_scale)
-    points = np.vstack([apply(T, c.points) for T, c in zip(transforms, clouds)])
-    colors = None
-    if all(c.colors is not None for c in clouds):
-        colors = np.vstack([c.colors for c in clouds])
-    write_ply(args.output, PointCloud(points, colors))
+    merged = concatenate([transformed(c, T) for T, c in zip(transforms, clouds)])
+    write_ply(args.output, merged)
     write_json(args.output.with_suffix(".json"), {
         "convention": "X_first = T X_cloud", "clouds": [str(p) for p in args.clouds],
         "transforms": [np.asarray(T).tolist() for T in transforms]})
-    print(f"merged {len(clouds)} clouds, {len(points)} points, into {args.output}")
+    print(f"merged {len(clouds)} clouds, {len(merged)} points, into {args.output}")
     return 0
 
 

@@ -128,6 +128,7 @@ class DenseOptions:
     max_depths: int = 192
     min_ncc: float = 0.4
     block_size: int = 5          # sgbm: matching window (px)
+    all_models: bool = True      # densify every SfM model of 3+ images, not only sparse/0
 
 
 @dataclass
@@ -138,6 +139,8 @@ class FusionOptions:
     max_depth_error: float = 0.01
     max_reproj_error: float = 1.0
     voxel_size: float = 0.0      # model units; 0 keeps every fused point
+    min_merge_overlap: float = 0.2  # another model's cloud joins model 0's when this share of it overlaps
+                                    # (and a quarter of that share of model 0 overlaps it)
 
 
 @dataclass

@@ -39,6 +39,11 @@ def reset_peak_rss() -> None:
         pass
 
 
+# Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 in their workers, which also freezes glibc's mmap
+# threshold at 128 KiB: every large temporary array is then mapped and unmapped, and the plane sweep runs
+# twice as slowly. These keep such arrays on the heap (LocalCluster here; docker/dask.yaml for compose).
+DASK_WORKER_ENV = {"MALLOC_TRIM_THRESHOLD_": 1 << 28, "MALLOC_MMAP_THRESHOLD_": 1 << 24}
+
 _SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
@@ -129,11 +134,7 @@ class DaskExecutor:
             import dask
 
             os.environ.update(_SINGLE_THREAD_ENV)  # inherited by the worker processes
-            # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 in their workers, which also freezes glibc's
-            # mmap threshold at 128 KiB: every large temporary array is then mapped and unmapped, and
-            # the plane sweep runs twice as slowly. Keep such arrays on the heap instead.
-            environ = {"MALLOC_TRIM_THRESHOLD_": 1 << 28, "MALLOC_MMAP_THRESHOLD_": 1 << 24}
-            with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in environ.items()}
+            with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in DASK_WORKER_ENV.items()}
                                  | {"distributed.worker.profile.enabled": False}):
                 self._cluster = LocalCluster(n_workers=default_workers(workers), threads_per_worker=1,
                                              processes=True, dashboard_address=None)

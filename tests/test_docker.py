@@ -48,6 +48,16 @@ def test_compose_has_scheduler_two_workers_and_a_driver_on_one_volume():
     assert volumes == {"data"} and "data" in spec["volumes"]
 
 
+def test_the_image_dask_config_keeps_worker_arrays_on_the_heap():
+    import yaml
+
+    from recon.executor import DASK_WORKER_ENV
+
+    config = yaml.safe_load((ROOT / "docker" / "dask.yaml").read_text())
+    assert config["distributed"]["nanny"]["pre-spawn-environ"] == DASK_WORKER_ENV
+    assert "COPY docker/dask.yaml /etc/dask/dask.yaml" in DOCKERFILE.read_text()
+
+
 def test_the_image_entry_point_runs_with_its_presets_directory(tmp_path):
     presets = tmp_path / "presets"
     shutil.copytree(ROOT / "pipelines", presets)

@@ -26,3 +26,24 @@ def voxel_down(cloud: PointCloud, voxel: float) -> PointCloud:
     colors = np.round(mean(cloud.colors)).astype(np.uint8) if cloud.colors is not None else None
     scalars = {k: mean(v)[:, 0].astype(np.float32) for k, v in cloud.scalars.items()}
     return PointCloud(mean(cloud.points), colors, normals, scalars)
+
+
+def transformed(cloud: PointCloud, T: np.ndarray) -> PointCloud:
+    """The cloud under X' = T X (4×4, a similarity: sR | t); normals rotated by R."""
+    T = np.asarray(T, np.float64)
+    scale = np.cbrt(np.linalg.det(T[:3, :3]))
+    normals = None
+    if cloud.normals is not None:
+        normals = (cloud.normals @ (T[:3, :3] / scale).T).astype(np.float32)
+    return PointCloud(cloud.points @ T[:3, :3].T + T[:3, 3], cloud.colors, normals, dict(cloud.scalars))
+
+
+def concatenate(clouds: list[PointCloud]) -> PointCloud:
+    """One cloud of all points; colours, normals and scalars kept where every cloud has them."""
+    def stacked(values):
+        return np.concatenate(values) if values and all(v is not None for v in values) else None
+
+    keys = set.intersection(*(set(c.scalars) for c in clouds)) if clouds else set()
+    return PointCloud(np.vstack([c.points for c in clouds]), stacked([c.colors for c in clouds]),
+                      stacked([c.normals for c in clouds]),
+                      {k: np.concatenate([c.scalars[k] for c in clouds]) for k in sorted(keys)})

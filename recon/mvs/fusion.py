@@ -81,12 +81,15 @@ def depth_normals(view: DepthView) -> np.ndarray:
     return n @ view.R  # camera → world: Rᵀ n, row-wise
 
 
-def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOptions, progress=None) -> PointCloud:
-    """One cloud from all views' depth maps; ``neighbours[i]`` lists the views checked against view i."""
+def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOptions, progress=None,
+         references: list[int] | None = None) -> PointCloud:
+    """One cloud from the depth maps of ``references`` (default: all views), in order; ``neighbours[i]``
+    lists the views checked against view i."""
     used = [~np.isfinite(v.depth) for v in views]  # True: unavailable (no depth, or consumed)
     normals = [v.normals if v.normals is not None else depth_normals(v) for v in views]
     out_points, out_colors, out_normals, out_support = [], [], [], []
-    for r, ref in enumerate(views):
+    for r in range(len(views)) if references is None else references:
+        ref = views[r]
         rows, cols = np.nonzero(~used[r])
         if len(rows) == 0:
             continue

@@ -1,4 +1,8 @@
-"""The dense and fusion stages: ``sparse/0`` → undistorted views → depth maps → ``dense/fused.ply``.
+"""The dense and fusion stages: ``sparse/N`` → undistorted views → depth maps → ``dense/fused.ply``.
+
+Every SfM model is densified in its own frame; each view belongs to a part (its model, or its cluster
+of a cluster-split model, from ``sparse/clusters.json``), parts are fused separately on the executor
+and merged by ICP (``recon.registration``).
 
 Workspace layout (COLMAP's dense layout where it has one):
     dense/images/NAME.png                          undistorted PINHOLE images at the dense size
@@ -6,12 +10,15 @@ Workspace layout (COLMAP's dense layout where it has one):
     dense/stereo/confidence/IMAGE.ncc.bin          confidence: NCC of the chosen depth (planesweep), or the
                                                    fraction of pairs agreeing with the median (sgbm)
     dense/views.json                               cameras, sources and depth ranges per view
-    dense/fused.ply                                fused cloud (colours, normals, supporting views)
+    dense/fused.ply                                fused cloud (colours, normals, supporting views), in the
+                                                   frame of sparse/0, with every SfM model that overlaps it
+    dense/fused_modelN.ply                         a model that does not overlap model 0, in its own frame
+    dense/parts.json                               the transforms of the parts (models, clusters) merged
 """
 
 from __future__ import annotations
 
-import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -68,43 +75,69 @@ def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray, str]:
     return (*plane_sweep(ref, K, sources, depth_range, PlaneSweepOptions(**job["planesweep"])), "planesweep")
 
 
-def run(ctx) -> dict:
+def _model_views(ws, opts, log) -> list[tuple[int, list, dict]]:
+    """(model number, views, sparse points) per SfM model to densify: ``sparse/0`` and, with
+    ``dense.all_models``, every other model of at least 3 images."""
     import pycolmap
 
-    from recon.mvs.views import load_views, select_sources
+    from recon.mvs.views import load_views
+
+    sparse = ws.root / "sparse"
+    if not (sparse / "0").is_dir():
+        raise ReconError(f"{sparse / '0'}: no sparse model to densify")
+    numbers = sorted(int(p.name) for p in sparse.iterdir() if p.is_dir() and p.name.isdigit())
+    out = []
+    for m in numbers if opts.all_models else [0]:
+        rec = pycolmap.Reconstruction(str(sparse / str(m)))
+        if m > 0 and rec.num_reg_images() < 3:
+            log.info(f"[dense] model {m}: {rec.num_reg_images()} images, not densified")
+            continue
+        views, points = load_views(rec, ws.images_dir, dense_dir(ws) / "images", opts.max_image_size)
+        out.append((m, views, points))
+    return out
+
+
+def _part_of(ws) -> dict[str, int]:
+    """Image name → cluster of a cluster-split SfM run (``sparse/clusters.json``), else empty."""
+    record = read_json(ws.root / "sparse" / "clusters.json")
+    return {name: k for k, names in enumerate(record["clusters"]) for name in names} if record else {}
+
+
+def run(ctx) -> dict:
+    from recon.mvs.views import select_sources
 
     ws, opts = ctx.workspace, ctx.options.dense
     if opts.method not in METHODS:
         raise ReconError(f"dense.method {opts.method!r}: one of {', '.join(METHODS)}")
-    model = ws.root / "sparse" / "0"
-    if not model.is_dir():
-        raise ReconError(f"{model}: no sparse model to densify")
-    rec = pycolmap.Reconstruction(str(model))
     image_dir = dense_dir(ws) / "images"
-    views, points = load_views(rec, ws.images_dir, image_dir, opts.max_image_size)
-    select_sources(views, points, opts.num_sources)
-    write_json(dense_dir(ws) / "views.json", [{
-        "name": v.name, "K": v.K.tolist(), "R": v.R.tolist(), "t": v.t.tolist(), "width": v.width,
-        "height": v.height, "sources": [views[s].name for s in v.sources], "depth_range": list(v.depth_range)}
-        for v in views])
+    models = _model_views(ws, opts, ctx.log)
+    cluster = _part_of(ws)
     sweep = {"window": opts.window, "pixels_per_depth": opts.pixels_per_depth, "max_depths": opts.max_depths,
              "min_ncc": opts.min_ncc}
-    jobs = []
-    for v in views:
-        if not v.sources or v.depth_range[0] <= 0:
-            ctx.log.warning(f"[dense] {v.name}: no source views or sparse points; no depth map")
-            continue
-        if _depth_path(ws, v.name).exists():
-            continue  # resumed
-        srcs = []
-        for s in v.sources:
-            src = views[s]
-            R_rel = src.R @ v.R.T
-            srcs.append({"image": str(image_dir / f"{Path(src.name).stem}.png"), "K": src.K.tolist(),
-                         "R_rel": R_rel.tolist(), "t_rel": (src.t - R_rel @ v.t).tolist()})
-        jobs.append({"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
-                     "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
-                     "planesweep": sweep, "sgbm": {"block_size": opts.block_size}})
+    records, jobs = [], []
+    for m, views, points in models:
+        select_sources(views, points, opts.num_sources)
+        for v in views:
+            part = f"{m}.{cluster[v.name]}" if m == 0 and v.name in cluster else f"{m}"
+            records.append({
+                "name": v.name, "model": m, "part": part, "K": v.K.tolist(), "R": v.R.tolist(), "t": v.t.tolist(),
+                "width": v.width, "height": v.height, "sources": [views[s].name for s in v.sources],
+                "depth_range": list(v.depth_range)})
+            if not v.sources or v.depth_range[0] <= 0:
+                ctx.log.warning(f"[dense] {v.name}: no source views or sparse points; no depth map")
+                continue
+            if _depth_path(ws, v.name).exists():
+                continue  # resumed
+            srcs = []
+            for s in v.sources:
+                src = views[s]
+                R_rel = src.R @ v.R.T
+                srcs.append({"image": str(image_dir / f"{Path(src.name).stem}.png"), "K": src.K.tolist(),
+                             "R_rel": R_rel.tolist(), "t_rel": (src.t - R_rel @ v.t).tolist()})
+            jobs.append({"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
+                         "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
+                         "planesweep": sweep, "sgbm": {"block_size": opts.block_size}})
+    write_json(dense_dir(ws) / "views.json", records)
     bar = ctx.progress(len(jobs), "depth maps")
     computed_by = {}  # depth maps of this run per method (sgbm views without a close source: plane sweep)
     for job, (depth, ncc, method) in ctx.executor.map_unordered(_depth_unit, jobs):
@@ -113,21 +146,26 @@ def run(ctx) -> dict:
         write_colmap_array(_depth_path(ws, job["name"]), np.where(np.isfinite(depth), depth, 0))  # last: marks done
         bar.update(1)
     bar.close()
-    valid = [float((read_colmap_array(_depth_path(ws, v.name)) > 0).mean()) for v in views
-             if _depth_path(ws, v.name).exists()]
-    return {"views": len(views), "depth_maps": len(valid),
+    valid = [float((read_colmap_array(_depth_path(ws, r["name"])) > 0).mean()) for r in records
+             if _depth_path(ws, r["name"]).exists()]
+    return {"views": len(records), "models": len(models), "parts": len({r["part"] for r in records}),
+            "depth_maps": len(valid),
             "mean_valid_fraction": round(float(np.mean(valid)), 3) if valid else 0.0,
             "computed_by": computed_by,
-            "image_size": [views[0].width, views[0].height] if views else None}
+            "image_size": [records[0]["width"], records[0]["height"]] if records else None}
 
 
-def load_depth_views(ws):
-    """The views with depth maps: (names, DepthView list, neighbour index lists)."""
+def load_depth_views(ws, references: list[str] | None = None):
+    """The views with depth maps — all, or ``references`` and their sources: (names, DepthView list,
+    neighbour index lists)."""
     from recon.mvs.fusion import DepthView
 
     record = read_json(dense_dir(ws) / "views.json")
     if record is None:
         raise ReconError(f"{dense_dir(ws) / 'views.json'}: missing; run the dense stage first")
+    if references is not None:
+        wanted = set(references) | {s for v in record if v["name"] in set(references) for s in v["sources"]}
+        record = [v for v in record if v["name"] in wanted]
     names, views = [], []
     for v in record:
         path = _depth_path(ws, v["name"])
@@ -143,19 +181,104 @@ def load_depth_views(ws):
     return names, views, neighbours
 
 
-def run_fusion(ctx) -> dict:
-    from recon.mvs.fusion import FusionOptions, fuse
+@dataclass
+class FusionTask:
+    """One part's fusion: its reference views are fused, checked against their sources (any part)."""
 
-    ws = ctx.workspace
-    names, views, neighbours = load_depth_views(ws)
-    if not views:
+    workspace: str
+    part: str
+    references: list[str]
+    options: dict
+
+
+def fuse_part(task: FusionTask):
+    """A part's fused cloud (a work unit; the driver writes it)."""
+    from recon.mvs.fusion import FusionOptions, fuse
+    from recon.workspace import Workspace
+
+    names, views, neighbours = load_depth_views(Workspace(Path(task.workspace)), task.references)
+    wanted = set(task.references)
+    return fuse(views, neighbours, FusionOptions(**task.options), references=[i for i, n in enumerate(names) if n in wanted])
+
+
+def run_fusion(ctx) -> dict:
+    """Fuse each part (a model, or a cluster of a cluster-split model) on the executor; parts of one
+    model are aligned by ICP, other models are registered onto model 0 (FPFH + RANSAC, ICP, with
+    scale) and kept apart when they do not overlap it."""
+    ws, opts = ctx.workspace, ctx.options.fusion
+    record = read_json(dense_dir(ws) / "views.json")
+    if record is None:
+        raise ReconError(f"{dense_dir(ws) / 'views.json'}: missing; run the dense stage first")
+    parts: dict[str, list[str]] = {}
+    for v in record:
+        if _depth_path(ws, v["name"]).exists():
+            parts.setdefault(v.get("part", "0"), []).append(v["name"])
+    if not parts:
         raise ReconError("no depth maps to fuse")
-    bar = ctx.progress(len(views), "fusion")
-    cloud = fuse(views, neighbours, FusionOptions(**dataclasses.asdict(ctx.options.fusion)),
-                 progress=lambda n: bar.update(n))
-    bar.close()
-    if len(cloud) == 0:
+    options = {k: getattr(opts, k) for k in ("min_consistent", "max_depth_error", "max_reproj_error", "voxel_size")}
+    tasks = [FusionTask(str(ws.root), p, names, options) for p, names in sorted(parts.items())]
+    clouds = {}
+    with ctx.progress(len(tasks), "fusion") as bar:
+        for task, cloud in ctx.executor.map_unordered(fuse_part, tasks):
+            clouds[task.part] = cloud
+            bar.update()
+    clouds = {p: c for p, c in clouds.items() if len(c)}
+    if not clouds:
         raise ReconError("fusion kept no point: the depth maps do not agree (check the sparse model)")
-    write_ply(dense_dir(ws) / "fused.ply", cloud)
-    return {"points": len(cloud), "views": len(views),
-            "mean_supporting_views": round(float(cloud.scalars["views"].mean()), 2)}
+    merged, report = _merge_parts(clouds, opts, ctx.log)
+    for m, cloud in merged.items():
+        write_ply(dense_dir(ws) / ("fused.ply" if m == 0 else f"fused_model{m}.ply"), cloud)
+    if len(clouds) > 1:
+        write_json(dense_dir(ws) / "parts.json", report)
+    main = merged[0] if 0 in merged else next(iter(merged.values()))
+    return {"points": len(main), "views": sum(map(len, parts.values())), "parts": len(clouds),
+            "models_merged": sum(1 for r in report["models"].values() if r["merged"]),
+            "mean_supporting_views": round(float(main.scalars["views"].mean()), 2)}
+
+
+def _merge_parts(clouds: dict[str, object], opts, log) -> tuple[dict[int, object], dict]:
+    """Clouds per model (0: model 0 and every model that overlaps it, in model 0's frame; others in
+    their own frame, to be written apart) and the transforms applied (``X_model0 = T X_part``)."""
+    from recon.geometry.cloud import concatenate, transformed
+    from recon.registration import overlap, refine_alignment, register_pair
+
+    report = {"convention": "X_model0 = T X_part", "parts": {}, "models": {}}
+    by_model: dict[int, list[str]] = {}
+    for p in sorted(clouds):
+        by_model.setdefault(int(p.split(".")[0]), []).append(p)
+    models = {}
+    for m, names in by_model.items():
+        transforms, edges = refine_alignment([clouds[p].points for p in names])
+        models[m] = concatenate([transformed(clouds[p], T) for p, T in zip(names, transforms)])
+        for p, T in zip(names, transforms):
+            report["parts"][p] = {"T": np.asarray(T).tolist(), "points": len(clouds[p])}
+        if len(names) > 1:
+            log.info(f"[fusion] model {m}: {len(names)} parts aligned by ICP over {len(edges)} overlaps")
+    if len(models) > 1 and 0 in models:
+        voxel = _spread_voxel(models[0].points)
+        out = {0: models[0]}
+        report["models"]["0"] = {"merged": True, "T": np.eye(4).tolist()}
+        for m in sorted(models)[1:]:
+            T = register_pair(models[m].points, models[0].points, voxel, with_scale=True)
+            share = overlap(models[m].points, models[0].points, T, voxel)
+            # the way back too: a cloud shrunk onto a patch of model 0 overlaps fully one way only
+            back = overlap(models[0].points, models[m].points, np.linalg.inv(T), voxel)
+            ok = share >= opts.min_merge_overlap and back >= opts.min_merge_overlap / 4
+            report["models"][str(m)] = {"merged": ok, "overlap": round(share, 3), "overlap_back": round(back, 3),
+                                        "T": np.asarray(T).tolist()}
+            if ok:
+                out[0] = concatenate([out[0], transformed(models[m], T)])
+                log.info(f"[fusion] model {m} registered onto model 0 (overlap {share:.2f})")
+            else:
+                out[m] = models[m]
+                log.warning(f"[fusion] model {m} does not overlap model 0 (overlap {share:.2f}, back "
+                            f"{back:.2f}): written apart as fused_model{m}.ply")
+        return out, report
+    report["models"] = {str(m): {"merged": m == 0} for m in models}
+    return models, report
+
+
+def _spread_voxel(points: np.ndarray) -> float:
+    """1/50 of the RMS spread (the registration voxel of ``recon merge``)."""
+    centre = np.median(points, axis=0)
+    return float(np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=1)))) / 50

@@ -28,26 +28,42 @@ from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 def split_view_graph(n_images: int, pair_weights: dict[tuple[int, int], float], max_size: int,
                      overlap: int) -> list[list[int]]:
     """Overlapping clusters (sorted image index lists) of at most ``max_size`` + ``overlap`` images."""
+    return add_overlap(view_graph_parts(n_images, pair_weights, max_size), pair_weights, overlap)
+
+
+def _weight_matrix(n_images: int, pair_weights: dict[tuple[int, int], float]) -> np.ndarray:
     W = np.zeros((n_images, n_images))
     for (i, j), w in pair_weights.items():
         W[i, j] = W[j, i] = w
+    return W
+
+
+def view_graph_parts(n_images: int, pair_weights: dict[tuple[int, int], float], max_size: int) -> list[list[int]]:
+    """Disjoint parts (sorted image index lists) of at most ``max_size`` images, by recursive bisection."""
+    W = _weight_matrix(n_images, pair_weights)
     parts = []
     stack = [np.arange(n_images)]
     while stack:
         part = stack.pop()
         if len(part) <= max_size:
-            parts.append(part)
+            parts.append(sorted(part.tolist()))
             continue
         stack.extend(_bisect(W[np.ix_(part, part)], part))
+    return sorted(parts, key=lambda p: p[0])
+
+
+def add_overlap(parts: list[list[int]], pair_weights: dict[tuple[int, int], float], overlap: int) -> list[list[int]]:
+    """Each part with the ``overlap`` outside images most strongly matched to it."""
+    W = _weight_matrix(sum(map(len, parts)), pair_weights)
     clusters = []
     for part in parts:
-        inside = np.zeros(n_images, bool)
+        inside = np.zeros(len(W), bool)
         inside[part] = True
         strength = W[:, part].sum(1)
         strength[inside] = -1
         extra = [int(j) for j in np.argsort(-strength)[:overlap] if strength[j] > 0]
-        clusters.append(sorted(set(part.tolist()) | set(extra)))
-    return sorted(clusters, key=lambda c: c[0])
+        clusters.append(sorted(set(part) | set(extra)))
+    return clusters
 
 
 def _bisect(W: np.ndarray, index: np.ndarray) -> list[np.ndarray]:
@@ -126,7 +142,8 @@ def clustered_sfm(data: SfmInput, options: SfmOptions, executor, log: logging.Lo
     log = log or logging.getLogger("recon.sfm")
     n = len(data.keypoints)
     weights = {k: float(len(g.inliers)) for k, g in data.geometries.items() if len(g.inliers)}
-    clusters = split_view_graph(n, weights, options.max_cluster_size, options.cluster_overlap)
+    parts = view_graph_parts(n, weights, options.max_cluster_size)
+    clusters = add_overlap(parts, weights, options.cluster_overlap)
     log.info(f"[sfm] {n} images in {len(clusters)} clusters of {min(map(len, clusters))}–{max(map(len, clusters))}")
     tasks = [ClusterTask(c, subset(data, c), options) for c in clusters]
     position = {tuple(c): k for k, c in enumerate(clusters)}
@@ -141,4 +158,4 @@ def clustered_sfm(data: SfmInput, options: SfmOptions, executor, log: logging.Lo
     reasons = {i: ("its cluster shares fewer than 3 registered images with the others" if any(
         i in clusters[k] for k in unmerged) else "not registered in its cluster")
         for i in range(n) if i not in registered}
-    return SfmResult([model], mapper.tracks, reasons)
+    return SfmResult([model], mapper.tracks, reasons, parts=[[i for i in p if i in registered] for p in parts])

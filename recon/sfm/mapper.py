@@ -50,6 +50,7 @@ class SfmResult:
     models: list[Model]
     tracks: Tracks
     unregistered: dict[int, str]  # image index -> reason
+    parts: list[list[int]] = field(default_factory=list)  # cluster-split runs: the view-graph parts (no overlap)
 
 
 class IncrementalMapper:

@@ -1,4 +1,8 @@
-"""The sfm stage: database → incremental mapper → ``sparse/N`` COLMAP binary models (0 the largest)."""
+"""The sfm stage: database → incremental mapper → ``sparse/N`` COLMAP binary models (0 the largest).
+
+A cluster-split run (recon.sfm.clusters) also writes ``sparse/clusters.json``: model 0's images per
+view-graph part, which the fusion stage fuses and aligns part by part.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ import shutil
 import numpy as np
 
 from recon.camera.projection import from_unified, to_unified
+from recon.io.atomic import write_json
 from recon.sfm.clusters import clustered_sfm
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 from recon.workspace import Workspace
@@ -115,6 +120,8 @@ def run(ctx) -> dict:
             "cameras": {cameras[c].camera_id: from_unified(cameras[c].model_id, model.unified[c]).tolist()
                         for c in sorted({int(data.image_camera[i]) for i in model.R})},
         })
+    if result.parts and tmp.exists():  # for the dense stage's per-cluster fusion (recon.mvs.stage)
+        write_json(tmp / "clusters.json", {"model": 0, "clusters": [[images[i].name for i in p] for p in result.parts]})
     shutil.rmtree(sparse, ignore_errors=True)
     if tmp.exists():
         tmp.rename(sparse)
