@@ -120,6 +120,16 @@ def real(name: str, root: Path, tmp: Path, overrides=()) -> None:
         margin = 0.05 * (hi - lo)
         inside = np.all((aligned >= lo - margin) & (aligned <= hi + margin), axis=1)
         print(f"  temple: {100 * inside.mean():.1f} % of fused points inside the README bounding box (+5 %)")
+        import trimesh
+
+        t0 = time.perf_counter()
+        ws, stages = run_stages(images, tmp / name, "mesh", overrides)
+        closed = trimesh.load(ws.root / "mesh" / "mesh_closed.ply", force="mesh")
+        vertices = s * closed.vertices @ R.T + t
+        within = np.all((vertices >= lo - margin) & (vertices <= hi + margin), axis=1)
+        print(f"  temple mesh stage {time.perf_counter() - t0:.1f} s: closed mesh {len(closed.faces)} faces, "
+              f"watertight {closed.is_watertight}, volume {closed.volume * s**3 * 1e6:.0f} cm³, "
+              f"{100 * within.mean():.1f} % of its vertices inside the box (+5 %)", flush=True)
 
 
 def synthetic(name: str, tmp: Path, overrides=()) -> None:

@@ -127,6 +127,7 @@ class DenseOptions:
     pixels_per_depth: float = 1.0
     max_depths: int = 192
     min_ncc: float = 0.4
+    slanted_planes: bool = True  # planesweep: also sweep planes parallel to a view's dominant slanted plane
     block_size: int = 5          # sgbm: matching window (px)
     all_models: bool = True      # densify every SfM model of 3+ images, not only sparse/0
 
@@ -139,6 +140,7 @@ class FusionOptions:
     max_depth_error: float = 0.01
     max_reproj_error: float = 1.0
     voxel_size: float = 0.0      # model units; 0 keeps every fused point
+    confident: float = 0.8       # planesweep pixels with this NCC, framed by one other view only, need it only (0: off)
     min_merge_overlap: float = 0.2  # another model's cloud joins model 0's when this share of it overlaps
                                     # (and a quarter of that share of model 0 overlaps it)
 

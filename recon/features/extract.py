@@ -41,21 +41,18 @@ def sift_features(gray: np.ndarray, opts: FeatureOptions) -> tuple[np.ndarray, n
         contrastThreshold=opts.peak_threshold * 2 * 3,
         edgeThreshold=opts.edge_threshold,
     )
-    keypoints = sift.detect(work, None)
-    if opts.upright:
+    if opts.upright:  # orientations set to zero before the descriptors: two passes
         unique = {}
-        for kp in keypoints:
+        for kp in sift.detect(work, None):
             kp.angle = 0.0
             unique.setdefault((round(kp.pt[0], 2), round(kp.pt[1], 2), round(kp.size, 2)), kp)
-        keypoints = list(unique.values())
-    if len(keypoints) > opts.max_num_features:
-        # keep the larger scales, as COLMAP does: they repeat across viewpoint and scale changes
-        # (sceaux: 27 454 verified inliers keeping the strongest responses, 59 938 keeping the largest)
-        order = np.lexsort(([-kp.response for kp in keypoints], [-kp.size for kp in keypoints]))
-        keypoints = [keypoints[i] for i in order[: opts.max_num_features]]
-    if not keypoints:
-        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
-    keypoints, desc = sift.compute(work, keypoints)
+        keypoints = _largest(list(unique.values()), opts.max_num_features)
+        keypoints, desc = sift.compute(work, keypoints) if keypoints else ((), None)
+    else:  # one pass (the pyramid is built once), then the cap: faster than detect + compute even
+        keypoints, desc = sift.detectAndCompute(work, None)  # with 4× more candidates than the cap
+        if len(keypoints) > opts.max_num_features:
+            order = _largest_order(keypoints, opts.max_num_features)
+            keypoints, desc = [keypoints[i] for i in order], desc[order]
     if desc is None or not keypoints:
         return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
     pts = np.array([kp.pt for kp in keypoints], np.float64)
@@ -67,6 +64,17 @@ def sift_features(gray: np.ndarray, opts: FeatureOptions) -> tuple[np.ndarray, n
     c, si = np.cos(theta), np.sin(theta)
     kps = np.stack([x, y, s * c, -s * si, s * si, s * c], axis=1).astype(np.float32)
     return kps, quantise_descriptors(desc, opts.root_sift)
+
+
+def _largest_order(keypoints, cap: int) -> np.ndarray:
+    """Indices of the ``cap`` keypoints of largest scale (ties: strongest response), as COLMAP keeps:
+    large scales repeat across viewpoint and scale changes (sceaux: 27 454 verified inliers keeping the
+    strongest responses, 59 938 keeping the largest)."""
+    return np.lexsort(([-kp.response for kp in keypoints], [-kp.size for kp in keypoints]))[:cap]
+
+
+def _largest(keypoints, cap: int) -> list:
+    return keypoints if len(keypoints) <= cap else [keypoints[i] for i in _largest_order(keypoints, cap)]
 
 
 def quantise_descriptors(desc: np.ndarray, root_sift: bool) -> np.ndarray:

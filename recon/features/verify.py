@@ -16,9 +16,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import minimize_scalar
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from recon.camera import calibration_matrix, with_focal
 from recon.config import GeometryOptions, MatchOptions
@@ -185,6 +182,8 @@ def refine_focal(points: list[tuple[np.ndarray, np.ndarray]], weights: list[floa
             r = sampson_errors(essential_from_pose(R, t), n1, n2) * f
             total += float(np.log1p(r**2).sum())  # Cauchy with a 1 px scale
         return total
+
+    from scipy.optimize import minimize_scalar  # here: importing scipy.optimize takes 0.4 s
 
     result = minimize_scalar(cost, bounds=(0.8 * focal, 1.25 * focal), method="bounded",
                              options={"xatol": 1e-3 * focal})
@@ -366,6 +365,9 @@ def run(ctx) -> dict:
 
 def match_graph_statistics(geoms: dict, image_ids: list[int], opts: GeometryOptions) -> dict:
     """Pairs tried and verified, inliers per verified pair (median, p10), configurations, components."""
+    from scipy.sparse import coo_matrix  # here, not at import: workers import this module (0.3 s)
+    from scipy.sparse.csgraph import connected_components
+
     verified = {k: g for k, g in geoms.items() if g.config != DEGENERATE and len(g.inliers) >= opts.min_num_inliers}
     inliers = np.array([len(g.inliers) for g in verified.values()])
     index = {iid: i for i, iid in enumerate(image_ids)}

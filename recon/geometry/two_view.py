@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from recon.geometry import skew
@@ -47,5 +46,7 @@ def refine_relative_pose(n1, n2, R, t, scale: float) -> tuple[np.ndarray, np.nda
         return sampson_errors(essential_from_pose(Rp, tp), n1, n2) / scale
 
     x0 = np.r_[r0, 0.0, 0.0]
+    from scipy.optimize import least_squares  # here: importing scipy.optimize takes 0.4 s, in every worker
+
     result = least_squares(residuals, x0, loss="cauchy", f_scale=1.0, method="trf", max_nfev=50)
     return pose(result.x)

@@ -54,6 +54,79 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
     return vertices, faces, vertex_colors
 
 
+def closed_surface(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, resolution: int = 320,
+                   seal: int = 2, support: np.ndarray | None = None, reach: int = 8):
+    """(vertices, faces, colours) of a watertight, manifold surface close to an oriented, almost
+    closed mesh: Open3D's Poisson surface has a few non-manifold edges and small holes, and where the
+    cloud is open (the unseen underside of an object) it runs out to its bounding box.
+
+    The mesh is sampled into voxels (``resolution`` along the longest side of its box), grown by
+    ``seal`` voxels to seal small holes. Each region of the space left (6-connected) is inside or
+    outside by the vote of the faces next to it: a point just behind a face (against its normal) votes
+    inside, one just in front votes outside. The occupancy (inside 1, band ½, outside 0) is smoothed
+    over the band's width and its ½ level contoured by VTK's flying edges on a grid padded with
+    outside voxels, so the surface closes — at the box where the mesh ran out to it — and cannot stay
+    open. With ``support`` (the fused cloud), voxels more than ``reach`` voxels from every support
+    point are outside: the solid ends where the surface was invented far from what was seen (Poisson's
+    extrapolation under an object), closed there, and only the largest solid piece is kept.
+    Accuracy: about one voxel. Colours come from the
+    nearest input vertex."""
+    import pyvista as pv
+    import trimesh
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    lo, hi = vertices.min(0), vertices.max(0)
+    voxel = float(np.max(hi - lo)) / resolution
+    origin = lo
+    dims = np.ceil((hi - lo) / voxel).astype(int) + 1
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    count = int(min(2e7, 4 * mesh.area / voxel**2))
+    samples = np.vstack([vertices, trimesh.sample.sample_surface(mesh, count, seed=0)[0]])
+
+    def cell(points):
+        return tuple(np.clip(np.floor((points - origin) / voxel).astype(int), 0, dims - 1).T)
+
+    band = np.zeros(dims, bool)
+    band[cell(samples)] = True
+    band = ndimage.binary_dilation(band, iterations=seal)
+    labels, n = ndimage.label(~band)  # no margin: a sheet running out to the box splits the space there
+    centres, normals = mesh.triangles_center, mesh.face_normals
+    step = (seal + 1.5) * voxel
+    votes = np.zeros((n + 1, 2))
+    np.add.at(votes[:, 0], labels[cell(centres - step * normals)], mesh.area_faces)
+    np.add.at(votes[:, 1], labels[cell(centres + step * normals)], mesh.area_faces)
+    solid = votes[:, 0] > votes[:, 1]
+    solid[0] = False
+    inside = solid[labels]
+    del labels
+    pad = 2 * seal + 2
+    field = np.where(band, np.float32(0.5), inside.astype(np.float32))
+    if support is not None:
+        near = np.zeros(dims, bool)
+        seen = support[np.all((support >= lo) & (support <= hi), axis=1)]
+        near[cell(seen)] = True
+        field[~ndimage.binary_dilation(near, iterations=reach)] = 0
+        pieces, count = ndimage.label(field > 0)
+        if count > 1:  # the largest piece: stray points leave bubbles of surface about them
+            sizes = np.bincount(pieces.ravel())
+            sizes[0] = 0
+            field[pieces != np.argmax(sizes)] = 0
+        del pieces
+    field = np.pad(field, pad)  # outside all round
+    field = ndimage.gaussian_filter(field, max(1.0, 0.75 * seal))
+    field[[0, -1]], field[:, [0, -1]], field[:, :, [0, -1]] = 0, 0, 0
+    grid = pv.ImageData(dimensions=field.shape, spacing=(voxel,) * 3, origin=tuple(origin + (0.5 - pad) * voxel))
+    grid.point_data["occupancy"] = field.ravel(order="F")
+    contour = grid.contour([0.5], scalars="occupancy", method="flying_edges").triangulate().clean()
+    out_vertices = np.asarray(contour.points, np.float64)
+    out_faces = np.asarray(contour.faces).reshape(-1, 4)[:, 1:]
+    out_colors = None
+    if colors is not None and len(out_vertices):
+        out_colors = colors[cKDTree(vertices).query(out_vertices, workers=-1)[1]]
+    return out_vertices, out_faces, out_colors
+
+
 def core_points(points: np.ndarray, quantile: float = 0.005, grow: float = 0.1) -> np.ndarray:
     """Mask of the points inside the box of the ``quantile``…1−``quantile`` coordinates grown by
     ``grow``: stray fused points far out would stretch Poisson's octree and coarsen the whole mesh."""
@@ -108,8 +181,9 @@ def run(ctx) -> dict:
         normals = _normals_of(ws.root / "dense" / "fused.ply")
         vertices, faces, colors = poisson_mesh(cloud.points, normals, cloud.colors, opts.poisson_depth,
                                                opts.trim_quantile)
-        write_mesh(mesh_dir(ws) / "mesh_closed.ply", vertices, faces, colors)
-        closed = bool(trimesh.Trimesh(vertices, faces, process=False).is_watertight)
+        write_mesh(mesh_dir(ws) / "mesh_closed.ply", *closed_surface(vertices, faces, colors,
+                                                                      support=cloud.points[core_points(cloud.points)]))
+        closed = bool(read_mesh(mesh_dir(ws) / "mesh_closed.ply").is_watertight)
         core = cloud.points[core_points(cloud.points)]
         extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
         vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core,

@@ -4,9 +4,11 @@ COLMAP's stereo fusion).
 A reference pixel with depth is kept when at least ``min_consistent`` other views agree: its 3D
 point, projected into the other view, lands within ``max_reproj_error`` px of where that view's own
 depth at that pixel projects back to the reference, with relative depth difference below
-``max_depth_error``. A kept pixel becomes one point, the mean of its consistent observations
-(position, colour, normal), and the matched pixels of the other views are consumed so that a surface
-seen by many views is not duplicated. Views are processed in order.
+``max_depth_error``; where only one other view frames the point (the scene's edges), that one
+agreeing suffices when the pixel's confidence is at least ``confident``. A kept pixel becomes one
+point, the mean of its consistent observations (position, colour, normal), and the matched pixels of
+the other views are consumed so that a surface seen by many views is not duplicated. Views are
+processed in order.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ class FusionOptions:
     max_depth_error: float = 0.01    # relative
     max_reproj_error: float = 1.0    # px
     voxel_size: float = 0.0          # optional down-sampling of the fused cloud (model units)
+    confident: float = 0.0           # a confident pixel that one other view only frames needs that one
 
 
 @dataclass
@@ -35,6 +38,7 @@ class DepthView:
     depth: np.ndarray                # H×W, inf where unknown
     colors: np.ndarray               # H×W×3 uint8 RGB
     normals: np.ndarray | None = None  # H×W×3 world-frame unit normals
+    confidence: np.ndarray | None = None  # H×W, the depth map's (NCC of the chosen depth)
 
 
 def backproject(view: DepthView, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -99,6 +103,7 @@ def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOpt
         sum_c = ref.colors[rows, cols].astype(np.float64)
         sum_n = normals[r][rows, cols].astype(np.float64)
         count = np.zeros(len(rows), np.int32)
+        framed = np.zeros(len(rows), np.int32)  # neighbours whose image the point falls in
         matches = []
         for s in neighbours[r]:
             src = views[s]
@@ -106,6 +111,7 @@ def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOpt
             h, w = src.depth.shape
             ci, ri = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
             inside = (z > 0) & (ci >= 0) & (ci < w) & (ri >= 0) & (ri < h)
+            framed += inside
             idx = np.flatnonzero(inside)
             zs = src.depth[ri[idx], ci[idx]].astype(np.float64)
             ok = np.isfinite(zs) & (np.abs(zs - z[idx]) <= options.max_depth_error * z[idx])
@@ -121,6 +127,9 @@ def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOpt
             count[idx] += 1
             matches.append((s, idx, ri[idx], ci[idx]))
         keep = count >= options.min_consistent
+        if options.confident > 0 and ref.confidence is not None:
+            # seen by one other view only (at the scene's edges): that one agreeing suffices when confident
+            keep |= (count >= 1) & (framed <= 1) & (ref.confidence[rows, cols] >= options.confident)
         n = (count + 1)[keep][:, None]
         out_points.append(sum_X[keep] / n)
         out_colors.append(np.round(sum_c[keep] / n).astype(np.uint8))

@@ -72,7 +72,8 @@ def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray, str]:
         result = sgbm_depth(ref, K, sources, depth_range, SgbmOptions(**job["sgbm"]))
         if result is not None:
             return (*result, "sgbm")
-    return (*plane_sweep(ref, K, sources, depth_range, PlaneSweepOptions(**job["planesweep"])), "planesweep")
+    slanted = [(np.array(p["normal"]), tuple(p["range"])) for p in job["slanted"]]
+    return (*plane_sweep(ref, K, sources, depth_range, PlaneSweepOptions(**job["planesweep"]), slanted), "planesweep")
 
 
 def _model_views(ws, opts, log) -> list[tuple[int, list, dict]]:
@@ -104,7 +105,7 @@ def _part_of(ws) -> dict[str, int]:
 
 
 def run(ctx) -> dict:
-    from recon.mvs.views import select_sources
+    from recon.mvs.views import scene_planes, select_sources, slanted_planes
 
     ws, opts = ctx.workspace, ctx.options.dense
     if opts.method not in METHODS:
@@ -117,6 +118,7 @@ def run(ctx) -> dict:
     records, jobs = [], []
     for m, views, points in models:
         select_sources(views, points, opts.num_sources)
+        planes = scene_planes(points) if opts.slanted_planes and opts.method == "planesweep" else []
         for v in views:
             part = f"{m}.{cluster[v.name]}" if m == 0 and v.name in cluster else f"{m}"
             records.append({
@@ -134,9 +136,11 @@ def run(ctx) -> dict:
                 R_rel = src.R @ v.R.T
                 srcs.append({"image": str(image_dir / f"{Path(src.name).stem}.png"), "K": src.K.tolist(),
                              "R_rel": R_rel.tolist(), "t_rel": (src.t - R_rel @ v.t).tolist()})
+            slanted = [{"normal": n.tolist(), "range": list(r)}
+                       for n, r in slanted_planes(v, planes, points)]
             jobs.append({"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
                          "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
-                         "planesweep": sweep, "sgbm": {"block_size": opts.block_size}})
+                         "planesweep": sweep, "slanted": slanted, "sgbm": {"block_size": opts.block_size}})
     write_json(dense_dir(ws) / "views.json", records)
     bar = ctx.progress(len(jobs), "depth maps")
     computed_by = {}  # depth maps of this run per method (sgbm views without a close source: plane sweep)
@@ -174,7 +178,9 @@ def load_depth_views(ws, references: list[str] | None = None):
         depth = read_colmap_array(path)
         depth = np.where(depth > 0, depth, np.inf).astype(np.float32)
         bgr = cv2.imread(str(dense_dir(ws) / "images" / f"{Path(v['name']).stem}.png"), cv2.IMREAD_COLOR)
-        views.append(DepthView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), depth, bgr[..., ::-1].copy()))
+        confidence = read_colmap_array(_confidence_path(ws, v["name"])) if _confidence_path(ws, v["name"]).exists() else None
+        views.append(DepthView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), depth, bgr[..., ::-1].copy(),
+                               confidence=confidence))
         names.append(v["name"])
     index = {n: i for i, n in enumerate(names)}
     neighbours = [[index[s] for s in v["sources"] if s in index] for v in record if v["name"] in index]
@@ -215,7 +221,8 @@ def run_fusion(ctx) -> dict:
             parts.setdefault(v.get("part", "0"), []).append(v["name"])
     if not parts:
         raise ReconError("no depth maps to fuse")
-    options = {k: getattr(opts, k) for k in ("min_consistent", "max_depth_error", "max_reproj_error", "voxel_size")}
+    options = {k: getattr(opts, k) for k in ("min_consistent", "max_depth_error", "max_reproj_error", "voxel_size",
+                                             "confident")}
     tasks = [FusionTask(str(ws.root), p, names, options) for p, names in sorted(parts.items())]
     clouds = {}
     with ctx.progress(len(tasks), "fusion") as bar:

@@ -118,3 +118,73 @@ def select_sources(views: list[DenseView], points: dict[int, np.ndarray], num_so
             scale_penalty = min(ratio, 1 / ratio) ** 2
             scores.append((float(_angle_weight(angle).sum() * scale_penalty), s))
         ref.sources = [s for _, s in sorted(scores, reverse=True)[:num_sources]]
+
+
+def scene_planes(points: dict[int, np.ndarray], max_planes: int = 3, min_share: float = 0.05,
+                 seed: int = 0) -> list[tuple[np.ndarray, float]]:
+    """Up to ``max_planes`` planes (unit normal n, offset c: nᵀX = c, world frame) that many sparse
+    points lie on — the ground, façades — by sequential RANSAC over point triples: inliers within 0.3 %
+    of the scene's extent (1st–99th percentile box), each plane holding at least ``min_share`` of the
+    points."""
+    if len(points) < 50:
+        return []
+    X = np.stack(list(points.values()))
+    extent = float(np.linalg.norm(np.percentile(X, 99, 0) - np.percentile(X, 1, 0)))
+    threshold = 0.003 * extent
+    rng = np.random.default_rng(seed)
+    left, planes = X, []
+    while len(planes) < max_planes and len(left) >= 50:
+        best, best_count = None, 0
+        for _ in range(500):
+            a, b, c = left[rng.choice(len(left), 3, replace=False)]
+            n = np.cross(b - a, c - a)
+            norm = np.linalg.norm(n)
+            if norm < 1e-12:
+                continue
+            n /= norm
+            count = int((np.abs((left - a) @ n) < threshold).sum())
+            if count > best_count:
+                best, best_count = (n, float(n @ a)), count
+        if best is None or best_count < min_share * len(X):
+            break
+        inliers = np.abs(left @ best[0] - best[1]) < threshold
+        centre = left[inliers].mean(0)
+        n = np.linalg.svd(left[inliers] - centre)[2][-1]  # least-squares normal of the inliers
+        planes.append((n, float(n @ centre)))
+        left = left[~inliers]
+    return planes
+
+
+def slanted_planes(view: DenseView, planes: list[tuple[np.ndarray, float]], points: dict[int, np.ndarray],
+                   max_planes: int = 2, min_slant: float = 60.0, min_support: int = 20,
+                   margin: float = 0.2) -> list[tuple[np.ndarray, tuple[float, float]]]:
+    """The scene planes a view sees at a grazing angle (normal more than ``min_slant`` degrees from its
+    optical axis) with at least ``min_support`` of its sparse points on them, most supported first and
+    none within 10° of another, as plane families for its sweep: [(unit normal n in the camera frame,
+    range of nᵀX over the view's points on the plane, widened by ``margin``)]. Up to about 60° the
+    fronto-parallel windows still correlate, and each family costs a sweep."""
+    if not planes or len(view.point_ids) < min_support:
+        return []
+    Xw = np.stack([points[i] for i in view.point_ids])
+    Xc = Xw @ view.R.T + view.t
+    threshold = 0.005 * float(np.median(np.abs(Xc[:, 2])))
+    found = []
+    for n_w, c_w in planes:
+        on_plane = np.abs(Xw @ n_w - c_w) < threshold
+        support = int(on_plane.sum())
+        n = view.R @ n_w  # the camera-frame normal; nᵀX_cam = c_w + nᵀt
+        c = c_w + float(n @ view.t)
+        if c < 0:  # orient it so that the plane is at nᵀX = c > 0 (in front of the camera)
+            n, c = -n, -c
+        if support < min_support or c <= 0 or np.degrees(np.arccos(min(1.0, abs(n[2])))) < min_slant:
+            continue
+        # the family sweeps about the plane itself (the rest is the fronto-parallel sweep's): a wide
+        # range of nᵀX would space its planes too far apart there
+        values = Xc[on_plane] @ n
+        lo, hi = min(float(np.percentile(values, 1)), c), max(float(np.percentile(values, 99)), c)
+        found.append((support, n, (lo * (1 - margin), hi * (1 + margin))))
+    chosen = []
+    for _, n, r in sorted(found, key=lambda f: -f[0]):
+        if len(chosen) < max_planes and all(abs(n @ m) < np.cos(np.radians(10)) for m, _ in chosen):
+            chosen.append((n, r))
+    return chosen

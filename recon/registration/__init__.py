@@ -225,9 +225,10 @@ def refine_alignment(clouds: list[np.ndarray], voxel: float | None = None,
         graph.nodes.append(reg.PoseGraphNode(np.eye(4)))
     edges = []
     criteria = reg.ICPConvergenceCriteria(max_iteration=50)
-    for i in range(len(clouds)):
-        for j in range(i + 1, len(clouds)):
-            share = float(reg.evaluate_registration(down[j], down[i], 2 * voxel, np.eye(4)).fitness)
+    for j in range(1, len(clouds)):
+        shares = [float(reg.evaluate_registration(down[j], down[i], 2 * voxel, np.eye(4)).fitness) for i in range(j)]
+        best = int(np.argmax(shares))
+        for i, share in enumerate(shares):
             if share < min_overlap:
                 continue
             T = np.eye(4)
@@ -235,7 +236,8 @@ def refine_alignment(clouds: list[np.ndarray], voxel: float | None = None,
                 T = reg.registration_icp(down[j], down[i], distance, T, reg.TransformationEstimationPointToPlane(),
                                          criteria).transformation
             info = reg.get_information_matrix_from_point_clouds(down[j], down[i], 2 * voxel, T)
-            graph.edges.append(reg.PoseGraphEdge(j, i, T, info, uncertain=True))
+            # the edge to the most overlapping earlier cloud is kept (a spanning forest); others may be pruned
+            graph.edges.append(reg.PoseGraphEdge(j, i, T, info, uncertain=i != best))
             edges.append((i, j, share))
     if edges:
         reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),

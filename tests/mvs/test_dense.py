@@ -126,8 +126,27 @@ def test_exports_load(dense_run):
     for suffix in ("glb", "obj", "ply"):
         mesh = trimesh.load(ws.root / "mesh" / f"mesh.{suffix}", force="mesh")
         assert len(mesh.faces) > 1000
+
+
+
+def test_closed_mesh_is_watertight_and_follows_the_surface(dense_run):
+    import open3d as o3d
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    scene, ws = dense_run
     closed = trimesh.load(ws.root / "mesh" / "mesh_closed.ply", force="mesh")
-    assert len(closed.faces) >= len(trimesh.load(ws.root / "mesh" / "mesh.ply", force="mesh").faces)
+    assert closed.is_watertight and closed.is_winding_consistent and closed.volume > 0
+    legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(closed.vertices),
+                                       o3d.utility.Vector3iVector(closed.faces))
+    assert legacy.is_edge_manifold() and legacy.is_vertex_manifold()
+    summary = json.loads((ws.root / "summary.json").read_text())["stages"]["mesh"]["counts"]
+    assert summary["closed_mesh_watertight"]
+    # where the trimmed mesh is (the surface the cloud supports), the closed one is within ~1 voxel
+    trimmed = trimesh.load(ws.root / "mesh" / "mesh.ply", force="mesh")
+    extent = float(np.max(np.ptp(closed.vertices, axis=0)))
+    distance = cKDTree(closed.vertices).query(trimmed.vertices)[0]
+    assert np.median(distance) < 2 * extent / 320, (np.median(distance), extent)
 
 
 def test_recon_export_formats(dense_run, tmp_path, capsys):
@@ -198,3 +217,48 @@ def test_glb_passes_the_khronos_validator(dense_run, tmp_path_factory):
                             timeout=300, cwd=prefix)
     report = json.loads(result.stdout)
     assert result.returncode == 0 and report["errors"] == 0, report
+
+
+def test_a_grazing_ground_is_swept_by_its_own_plane_family(synthetic_scene):
+    """The building's ground, seen at 88° from the optical axis: fronto-parallel windows warp too
+    much across views (measured 82–85 % of its pixels within 1 %); the plane family found from the
+    scene's points (the ground) brings it to 95–97 %."""
+    from datasets.synthetic import load_views
+    from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
+    from recon.mvs.views import DenseView, scene_planes, slanted_planes
+
+    scene = synthetic_scene("building", 5)
+    views = load_views(scene)
+    gray = {v.name: cv2.imread(str(scene / "images" / v.name), cv2.IMREAD_GRAYSCALE).astype(np.float32) for v in views}
+    ref = views[2]
+    sources = []
+    for s in (0, 1, 3, 4):
+        R_rel = views[s].R @ ref.R.T
+        sources.append((gray[views[s].name], views[s].K, R_rel, views[s].t - R_rel @ ref.t))
+    gt = read_pfm(scene / "gt" / "depth" / (ref.name[:-4] + ".pfm"))
+    finite = gt[np.isfinite(gt)]
+    # the scene's points seen by the reference stand in for the sparse points
+    X = read_point_cloud(scene / "gt" / "points.ply").points
+    X = X[np.random.default_rng(0).choice(len(X), 3000, replace=False)]
+    z = (X @ ref.R.T + ref.t)[:, 2]
+    points = {i: x for i, x in enumerate(X) if z[i] > 0}
+    view = DenseView(ref.name, ref.K, ref.R, ref.t, gt.shape[1], gt.shape[0], np.array(sorted(points)))
+    planes = scene_planes(points)
+    families = slanted_planes(view, planes, points)
+    assert families, planes
+    normal = families[0][0]
+    assert abs(normal @ (ref.R @ np.array([0, 0, 1.0]))) > 0.99  # the ground: world z
+    h, w = gt.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    rays = np.stack([(cols + 0.5 - ref.K[0, 2]) / ref.K[0, 0], (rows + 0.5 - ref.K[1, 2]) / ref.K[1, 1],
+                     np.ones((h, w))], -1)
+    up = ref.R @ np.array([0, 0, 1.0])  # world z in the camera frame: z_world = upᵀ (X_cam − t)
+    with np.errstate(invalid="ignore"):
+        ground = np.isfinite(gt) & (np.abs((rays * gt[..., None]) @ up - up @ ref.t) < 0.01 * gt)
+    shares = []
+    for slanted in ([], families[:1]):
+        depth, _ = plane_sweep(gray[ref.name], ref.K, sources, (0.8 * finite.min(), 1.2 * finite.max()),
+                               PlaneSweepOptions(), slanted)
+        with np.errstate(invalid="ignore"):
+            shares.append(float((ground & (np.abs(depth - gt) < 0.01 * gt)).sum() / ground.sum()))
+    assert shares[1] >= 0.9 and shares[1] >= shares[0] + 0.05, shares
