@@ -8,8 +8,9 @@ stages, timed (wall, peak memory of the driver and of the workers), the fused po
 ``pycolmap.stereo_fusion`` run on our own depth maps (point count, and accuracy/completeness of the
 two clouds against each other at 0.5 % of the scene extent). On temple: the fraction of fused points
 inside the object's bounding box from its README, after a Sim(3) of our cameras onto the true ones.
-On synthetic scenes: F1 at 0.5 % of the extent of the fused cloud and of the mesh, with the true and
-with our own poses, and the fraction of textured pixels within 1 % of the true depth.
+On synthetic scenes: F1 at 0.5 % of the extent of the fused cloud and of the mesh, with our own SfM
+poses and with the true ones (points triangulated by pycolmap from our matches); the share of
+textured pixels within 1 % of the true depth is asserted by tests/mvs/test_dense.py.
 The OpenMVS anchor (DensifyPointCloud on fountain at 768×512 on these 2 cores: 164 s, 568 000 points,
 358 MB) comes from the dense issue; it is not rerun here.
 """
@@ -136,20 +137,75 @@ def synthetic(name: str, tmp: Path, overrides=()) -> None:
     from datasets.synthetic import write_scene
 
     scene = write_scene(name, tmp / f"synthetic_{name}")
-    extent = json.loads((scene / "scene.json").read_text())["extent_m"]
     t0 = time.perf_counter()
     ws, stages = run_stages(scene / "images", tmp / f"ws_{name}", "export", overrides)
     wall = time.perf_counter() - t0
+    score(name, "our SfM poses", ws, scene, tmp)
+    print(f"  whole pipeline {wall:.1f} s; dense {stages['dense']['wall_s']:.1f} s; fused "
+          f"{stages['fusion']['counts']['points']} points")
+    ws_true = true_pose_model(scene, tmp / f"ws_{name}_true")
+    t0 = time.perf_counter()
+    counts = dense_fusion_mesh(ws_true, overrides)
+    print(f"  true poses: dense → mesh {time.perf_counter() - t0:.1f} s; fused {counts['points']} points")
+    score(name, "true poses", ws_true, scene, tmp)
+
+
+def true_pose_model(scene: Path, ws_dir: Path):
+    """A workspace whose sparse/0 holds the true cameras with points triangulated by pycolmap from our
+    verified matches (the dense stage needs sparse points for its sources and depth ranges)."""
+    import pycolmap
+
+    from datasets.synthetic import load_views
+    from recon.io.database import Database
+
+    ws, _ = run_stages(scene / "images", ws_dir, "geometry")
+    with Database(ws.database_path, readonly=True) as db:
+        ids = {im.name: (im.image_id, im.camera_id) for im in db.images()}
+    rec = pycolmap.Reconstruction()
+    for view in sorted(load_views(scene), key=lambda v: v.name):
+        image_id, camera_id = ids[view.name]
+        if camera_id not in rec.cameras:  # the database's model (SIMPLE_RADIAL) with the true intrinsics
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(
+                model="SIMPLE_RADIAL", width=view.width, height=view.height,
+                params=[view.K[0, 0], view.K[0, 2], view.K[1, 2], 0.0], camera_id=camera_id))
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=view.name, camera_id=camera_id, image_id=image_id),
+                                         pycolmap.Rigid3d(pycolmap.Rotation3d(view.R), view.t))
+    out = ws.root / "sparse" / "0"
+    out.mkdir(parents=True)
+    pycolmap.triangulate_points(rec, ws.database_path, scene / "images", out)
+    return ws
+
+
+def dense_fusion_mesh(ws, overrides=()) -> dict:
+    """The dense, fusion and mesh stages on a workspace's sparse/0, outside the orchestrator."""
+    from recon import mesh
+    from recon.config import load_options
+    from recon.mvs import stage
+    from recon.pipeline import Context
+
+    ctx = Context(ws, load_options("default", list(overrides)), logging.getLogger("bench"), quiet=True)
+    try:
+        stage.run(ctx)
+        counts = stage.run_fusion(ctx)
+        mesh.run(ctx)
+    finally:
+        ctx.executor.close()
+    return counts
+
+
+def score(name: str, label: str, ws, scene: Path, tmp: Path) -> None:
+    """F1 of the fused cloud and of the mesh (sampled) against the scene's truth at 0.5 % of its extent."""
     import trimesh
 
     from recon.cli import main as cli
     from recon.io.ply import PointCloud, write_ply
 
+    extent = json.loads((scene / "scene.json").read_text())["extent_m"]
     mesh = trimesh.load(ws.root / "mesh" / "mesh.ply", force="mesh")
     samples, _ = trimesh.sample.sample_surface(mesh, 500_000, seed=0)
     write_ply(tmp / f"{name}_mesh.ply", PointCloud(np.asarray(samples)))
-    for label, path in (("fused", ws.root / "dense" / "fused.ply"), ("mesh", tmp / f"{name}_mesh.ply")):
-        out = tmp / f"{name}_{label}.json"
+    for kind, path in (("fused", ws.root / "dense" / "fused.ply"), ("mesh", tmp / f"{name}_mesh.ply")):
+        out = tmp / f"{name}_{kind}.json"
         with open(out, "w") as handle:
             stdout, sys.stdout = sys.stdout, handle
             try:
@@ -159,10 +215,8 @@ def synthetic(name: str, tmp: Path, overrides=()) -> None:
             finally:
                 sys.stdout = stdout
         r = json.loads(out.read_text())
-        print(f"synthetic {name} (our SfM poses) {label}: F1 {r['f1'][0]:.3f} (accuracy {r['accuracy'][0]:.3f}, "
+        print(f"synthetic {name} ({label}) {kind}: F1 {r['f1'][0]:.3f} (accuracy {r['accuracy'][0]:.3f}, "
               f"completeness {r['completeness'][0]:.3f}) at {0.005 * extent:.4f} m", flush=True)
-    print(f"  whole pipeline {wall:.1f} s; dense {stages['dense']['wall_s']:.1f} s; fused "
-          f"{stages['fusion']['counts']['points']} points")
 
 
 def main() -> int:

@@ -230,14 +230,14 @@ def run_fusion(ctx) -> dict:
             clouds[task.part] = cloud
             bar.update()
     clouds = {p: c for p, c in clouds.items() if len(c)}
-    if not clouds:
-        raise ReconError("fusion kept no point: the depth maps do not agree (check the sparse model)")
+    if not any(p.split(".")[0] == "0" for p in clouds):
+        raise ReconError("fusion kept no point of model 0: its depth maps do not agree (check sparse/0)")
     merged, report = _merge_parts(clouds, opts, ctx.log)
     for m, cloud in merged.items():
         write_ply(dense_dir(ws) / ("fused.ply" if m == 0 else f"fused_model{m}.ply"), cloud)
     if len(clouds) > 1:
         write_json(dense_dir(ws) / "parts.json", report)
-    main = merged[0] if 0 in merged else next(iter(merged.values()))
+    main = merged[0]
     return {"points": len(main), "views": sum(map(len, parts.values())), "parts": len(clouds),
             "models_merged": sum(1 for r in report["models"].values() if r["merged"]),
             "mean_supporting_views": round(float(main.scalars["views"].mean()), 2)}
