@@ -28,6 +28,12 @@ class ExtractTask:
     max_pixels: int
 
 
+# Below this many pixels one detect-and-compute pass is faster than detecting, capping and computing
+# descriptors in a second pass, which builds the pyramid again (temple, 0.3 MP: 0.11 against 0.135 s);
+# above it the descriptors of every candidate cost more (sceaux, 6 MP, 35 000 candidates for 8192).
+ONE_PASS_MAX_PIXELS = 2_000_000
+
+
 def sift_features(gray: np.ndarray, opts: FeatureOptions) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints (N, 6) float32 in COLMAP layout at ``gray``'s resolution after processing-size scaling,
     and uint8 descriptors (N, 128). ``gray`` is the full-size image."""
@@ -41,15 +47,20 @@ def sift_features(gray: np.ndarray, opts: FeatureOptions) -> tuple[np.ndarray, n
         contrastThreshold=opts.peak_threshold * 2 * 3,
         edgeThreshold=opts.edge_threshold,
     )
-    if opts.upright:  # orientations set to zero before the descriptors: two passes
-        unique = {}
-        for kp in sift.detect(work, None):
-            kp.angle = 0.0
-            unique.setdefault((round(kp.pt[0], 2), round(kp.pt[1], 2), round(kp.size, 2)), kp)
-        keypoints = _largest(list(unique.values()), opts.max_num_features)
+    if opts.upright or work.size > ONE_PASS_MAX_PIXELS:
+        # two passes: detect, cap, then descriptors for the kept keypoints only (upright: with their
+        # orientations set to zero first)
+        keypoints = sift.detect(work, None)
+        if opts.upright:
+            unique = {}
+            for kp in keypoints:
+                kp.angle = 0.0
+                unique.setdefault((round(kp.pt[0], 2), round(kp.pt[1], 2), round(kp.size, 2)), kp)
+            keypoints = list(unique.values())
+        keypoints = _largest(keypoints, opts.max_num_features)
         keypoints, desc = sift.compute(work, keypoints) if keypoints else ((), None)
-    else:  # one pass (the pyramid is built once), then the cap: faster than detect + compute even
-        keypoints, desc = sift.detectAndCompute(work, None)  # with 4× more candidates than the cap
+    else:  # small images: one pass (the pyramid built once), then the cap
+        keypoints, desc = sift.detectAndCompute(work, None)
         if len(keypoints) > opts.max_num_features:
             order = _largest_order(keypoints, opts.max_num_features)
             keypoints, desc = [keypoints[i] for i in order], desc[order]
