@@ -2,7 +2,8 @@
 (Open3D VoxelBlockGrid), vertex colours, and the mesh and export stages.
 
 Outputs: ``mesh/mesh.ply``, the surface where the cloud supports it, and for Poisson
-``mesh/mesh_closed.ply``, Poisson's watertight surface before trimming (mesh stage);
+``mesh/mesh_closed.ply``, a watertight, manifold surface made from Poisson's untrimmed one
+(``closed_surface``; mesh stage);
 ``mesh/mesh.glb`` and ``mesh/mesh.obj`` (export stage). Trimming removes the vertices farther from
 the fused cloud than ``mesh.trim_distance`` Poisson cells (and, optionally, those of the lowest
 density quantile): Poisson closes every hole and invents surface where nothing was seen.
@@ -69,8 +70,7 @@ def closed_surface(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray |
     open. With ``support`` (the fused cloud), voxels more than ``reach`` voxels from every support
     point are outside: the solid ends where the surface was invented far from what was seen (Poisson's
     extrapolation under an object), closed there, and only the largest solid piece is kept.
-    Accuracy: about one voxel. Colours come from the
-    nearest input vertex."""
+    Accuracy: about one voxel. Colours come from the nearest input vertex."""
     import pyvista as pv
     import trimesh
     from scipy import ndimage
@@ -107,8 +107,8 @@ def closed_surface(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray |
         seen = support[np.all((support >= lo) & (support <= hi), axis=1)]
         near[cell(seen)] = True
         field[~ndimage.binary_dilation(near, iterations=reach)] = 0
-        pieces, count = ndimage.label(field > 0)
-        if count > 1:  # the largest piece: stray points leave bubbles of surface about them
+        pieces, n_pieces = ndimage.label(field > 0)
+        if n_pieces > 1:  # the largest piece: stray points leave bubbles of surface about them
             sizes = np.bincount(pieces.ravel())
             sizes[0] = 0
             field[pieces != np.argmax(sizes)] = 0
@@ -181,10 +181,10 @@ def run(ctx) -> dict:
         normals = _normals_of(ws.root / "dense" / "fused.ply")
         vertices, faces, colors = poisson_mesh(cloud.points, normals, cloud.colors, opts.poisson_depth,
                                                opts.trim_quantile)
-        write_mesh(mesh_dir(ws) / "mesh_closed.ply", *closed_surface(vertices, faces, colors,
-                                                                      support=cloud.points[core_points(cloud.points)]))
-        closed = bool(read_mesh(mesh_dir(ws) / "mesh_closed.ply").is_watertight)
         core = cloud.points[core_points(cloud.points)]
+        closed_vertices, closed_faces, closed_colors = closed_surface(vertices, faces, colors, support=core)
+        write_mesh(mesh_dir(ws) / "mesh_closed.ply", closed_vertices, closed_faces, closed_colors)
+        closed = bool(trimesh.Trimesh(closed_vertices, closed_faces, process=False).is_watertight)
         extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
         vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core,
                                                 opts.trim_distance * 1.1 * extent / 2**opts.poisson_depth)
