@@ -88,8 +88,9 @@ def point_to_plane_sim3(src: np.ndarray, src_normals: np.ndarray, dst: np.ndarra
     """Sim(3) refinement of ``init`` by symmetric point-to-plane ICP with a scale: Gauss–Newton on
     n·(s R p + t − q) over the nearest neighbours within each of ``distances`` in turn, both from the
     source into the target (target normals) and back (source normals), with Huber weights. One-way
-    ICP with a scale shrinks a cloud that only partly overlaps the other one: shrinking packs more of
-    it into the overlap. The way back penalises that, since the target's points there lose partners."""
+    point-to-plane ICP with a scale shrinks a cloud that only partly overlaps the other one (0.565 for
+    a true 0.588 in the merge test's scene): shrinking packs more of it into the overlap. The way back
+    penalises that, since the target's points there lose partners (0.586 from the truth)."""
     from scipy.spatial import cKDTree
     from scipy.spatial.transform import Rotation
 
