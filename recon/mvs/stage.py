@@ -247,7 +247,7 @@ def _merge_parts(clouds: dict[str, object], opts, log) -> tuple[dict[int, object
     """Clouds per model (0: model 0 and every model that overlaps it, in model 0's frame; others in
     their own frame, to be written apart) and the transforms applied (``X_model0 = T X_part``)."""
     from recon.geometry.cloud import concatenate, transformed
-    from recon.registration import overlap, refine_alignment, register_pair
+    from recon.registration import overlap, refine_alignment, register_pair, spread
 
     report = {"convention": "X_model0 = T X_part", "parts": {}, "models": {}}
     by_model: dict[int, list[str]] = {}
@@ -262,7 +262,7 @@ def _merge_parts(clouds: dict[str, object], opts, log) -> tuple[dict[int, object
         if len(names) > 1:
             log.info(f"[fusion] model {m}: {len(names)} parts aligned by ICP over {len(edges)} overlaps")
     if len(models) > 1 and 0 in models:
-        voxel = _spread_voxel(models[0].points)
+        voxel = spread(models[0].points)[1] / 50  # as recon merge
         out = {0: models[0]}
         report["models"]["0"] = {"merged": True, "T": np.eye(4).tolist()}
         for m in sorted(models)[1:]:
@@ -284,8 +284,3 @@ def _merge_parts(clouds: dict[str, object], opts, log) -> tuple[dict[int, object
     report["models"] = {str(m): {"merged": m == 0} for m in models}
     return models, report
 
-
-def _spread_voxel(points: np.ndarray) -> float:
-    """1/50 of the RMS spread (the registration voxel of ``recon merge``)."""
-    centre = np.median(points, axis=0)
-    return float(np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=1)))) / 50

@@ -20,7 +20,8 @@ def _o3d_cloud(points: np.ndarray, voxel: float, colors: np.ndarray | None = Non
     return pc
 
 
-def _spread(points: np.ndarray) -> tuple[np.ndarray, float]:
+def spread(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """(median, RMS distance from it) of a cloud: its centre and size for scale and voxel defaults."""
     centre = np.median(points, axis=0)
     return centre, float(np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=1))))
 
@@ -32,8 +33,8 @@ def coarse_sim3(src: np.ndarray, dst: np.ndarray, voxel: float | None = None, se
     (``voxel`` defaults to 1/40 of the target's spread)."""
     import open3d as o3d
 
-    c_src, r_src = _spread(src)
-    c_dst, r_dst = _spread(dst)
+    c_src, r_src = spread(src)
+    c_dst, r_dst = spread(dst)
     scale = r_dst / r_src if with_scale else 1.0
     voxel = voxel or r_dst / 40
     scaled = (src - c_src) * scale + c_dst
@@ -61,7 +62,7 @@ def icp_sim3(src: np.ndarray, dst: np.ndarray, init: np.ndarray, voxel: float | 
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    _, r_dst = _spread(dst)
+    _, r_dst = spread(dst)
     voxel = voxel or r_dst / 100
     a, b = _o3d_cloud(src, voxel), _o3d_cloud(dst, voxel)
     T = np.asarray(init, np.float64)
@@ -179,8 +180,7 @@ def merge_clouds(clouds: list[np.ndarray], voxel: float | None = None, with_scal
     reg = o3d.pipelines.registration
     if len(clouds) < 2:
         return [np.eye(4) for _ in clouds]
-    _, spread = _spread(clouds[0])
-    voxel = voxel or spread / 50
+    voxel = voxel or spread(clouds[0])[1] / 50
     down = [_o3d_cloud(c, voxel) for c in clouds]  # for the information matrices, once per cloud
     graph = reg.PoseGraph()
     graph.nodes.append(reg.PoseGraphNode(np.eye(4)))
@@ -219,7 +219,7 @@ def refine_alignment(clouds: list[np.ndarray], voxel: float | None = None,
     reg = o3d.pipelines.registration
     if len(clouds) < 2:
         return [np.eye(4) for _ in clouds], []
-    voxel = voxel or _spread(clouds[0])[1] / 200
+    voxel = voxel or spread(clouds[0])[1] / 200
     down = [_o3d_cloud(c, voxel) for c in clouds]
     graph = reg.PoseGraph()
     for _ in clouds:
