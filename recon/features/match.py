@@ -16,7 +16,7 @@ from recon.config import MatchOptions
 from recon.io.database import clear_read_cache, pair_id, read_cached
 from recon.workspace import Workspace
 
-_BLOCK = 2048
+_BLOCK = 1024  # rows of the similarity matrix per product (2048: 25 % slower, out of cache)
 
 
 def unit_descriptors(desc: np.ndarray) -> np.ndarray:

@@ -77,14 +77,20 @@ def estimate_essential(n1, n2, focal: float, opts: GeometryOptions):
     return E, mask, R, t
 
 
+def fundamental_and_homography(x1, x2, opts: GeometryOptions):
+    """(F, F's inlier mask, H, H's inlier mask) of matched pixel coordinates."""
+    return (*estimate_fundamental(x1, x2, opts), *estimate_homography(x1, x2, opts))
+
+
 def normalise(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     return (points - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
 
 
-def verify_matches(p1, p2, matches, K1, K2, opts: GeometryOptions) -> TwoViewGeometry:
+def verify_matches(p1, p2, matches, K1, K2, opts: GeometryOptions, fh=None) -> TwoViewGeometry:
     """Two-view geometry of matched points ``p1[matches[:, 0]]`` ↔ ``p2[matches[:, 1]]`` (pixels).
 
-    ``K1``/``K2`` are given when the focal lengths are trusted (then E is estimated).
+    ``K1``/``K2`` are given when the focal lengths are trusted (then E is estimated). ``fh``: F, its
+    inlier mask, H and its mask already estimated from these matches (by the self-calibration pass).
     """
     n = len(matches)
     empty = TwoViewGeometry(DEGENERATE, np.zeros((0, 2), np.uint32))
@@ -92,8 +98,7 @@ def verify_matches(p1, p2, matches, K1, K2, opts: GeometryOptions) -> TwoViewGeo
         return empty
     x1 = p1[matches[:, 0]].astype(np.float64)
     x2 = p2[matches[:, 1]].astype(np.float64)
-    F, f_mask = estimate_fundamental(x1, x2, opts)
-    H, h_mask = estimate_homography(x1, x2, opts)
+    F, f_mask, H, h_mask = fh if fh is not None else fundamental_and_homography(x1, x2, opts)
     n_f, n_h = int(f_mask.sum()), int(h_mask.sum())
     E = R = t = None
     n_e, e_mask = 0, np.zeros(n, bool)
@@ -163,31 +168,67 @@ def self_calibrate_focal(fundamentals: list[np.ndarray], width: int, height: int
     return {"focal": focal, "cost": best, "sharpness": float(sharpness)}
 
 
-def refine_focal(points: list[tuple[np.ndarray, np.ndarray]], weights: list[float], focal: float,
+@dataclass
+class FocalCurveTask:
+    """One pair's inlier sample (pixels) and the trial focal lengths of ``focal_cost_curve``."""
+    x1: np.ndarray
+    x2: np.ndarray
+    focals: np.ndarray
+    cx: float
+    cy: float
+    max_error: float
+
+
+def focal_cost_curve(task: FocalCurveTask) -> np.ndarray:
+    """A pair's Cauchy-robust Sampson cost (1 px scale) at each trial focal, its relative pose refined at
+    each: RANSAC at the middle focal, then warm-started from the neighbouring focal outwards (the pose
+    moves little from one focal to the next). Zeros when no essential matrix is found."""
+    costs = np.zeros(len(task.focals))
+    middle = len(task.focals) // 2
+    start = None
+    for order in (range(middle, len(task.focals)), range(middle - 1, -1, -1)):
+        pose = start
+        for k in order:
+            f = task.focals[k]
+            K = np.array([[f, 0, task.cx], [0, f, task.cy], [0, 0, 1.0]])
+            n1, n2 = normalise(task.x1, K), normalise(task.x2, K)
+            if pose is None:
+                E, _ = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.RANSAC, 0.999, task.max_error / f)
+                if E is None or E.shape != (3, 3):
+                    return np.zeros(len(task.focals))
+                _, R, t, _ = cv2.recoverPose(E, n1, n2, np.eye(3))
+                pose = (R, t.ravel())
+            pose = refine_relative_pose(n1, n2, *pose, scale=1.0 / f)
+            if start is None:
+                start = pose
+            r = sampson_errors(essential_from_pose(*pose), n1, n2) * f
+            costs[k] = float(np.log1p(r**2).sum())
+    return costs
+
+
+def refine_focal(executor, points: list[tuple[np.ndarray, np.ndarray]], weights: list[float], focal: float,
                  cx: float, cy: float, opts: GeometryOptions) -> float:
-    """Refine a self-calibrated focal by minimising the robust Sampson error (pixels) of the best pairs,
-    each with its own refined relative pose, over focal lengths within ±20 %."""
+    """Refine a self-calibrated focal by minimising the robust Sampson error (pixels) of the best 15 pairs,
+    each with its own refined relative pose, over focal lengths within -20 %/+25 %: the summed cost on
+    a grid of 11 focals (4.5 % apart), then on 7 about its minimum (1.5 % apart), and the vertex of the
+    parabola through the best of those and its neighbours. The pairs run in parallel on ``executor``."""
     best = np.argsort(weights)[::-1][:15]
 
-    def cost(f: float) -> float:
-        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-        total = 0.0
-        for i in best:
-            n1, n2 = normalise(points[i][0], K), normalise(points[i][1], K)
-            E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.RANSAC, 0.999, opts.max_error / f)
-            if E is None or E.shape != (3, 3):
-                continue
-            _, R, t, _ = cv2.recoverPose(E, n1, n2, np.eye(3))
-            R, t = refine_relative_pose(n1, n2, R, t.ravel(), scale=1.0 / f)
-            r = sampson_errors(essential_from_pose(R, t), n1, n2) * f
-            total += float(np.log1p(r**2).sum())  # Cauchy with a 1 px scale
-        return total
+    def total(focals: np.ndarray) -> np.ndarray:
+        tasks = [FocalCurveTask(points[i][0], points[i][1], focals, cx, cy, opts.max_error) for i in best]
+        return sum(curve for _, curve in executor.map_unordered(focal_cost_curve, tasks))
 
-    from scipy.optimize import minimize_scalar  # here: importing scipy.optimize takes 0.4 s
-
-    result = minimize_scalar(cost, bounds=(0.8 * focal, 1.25 * focal), method="bounded",
-                             options={"xatol": 1e-3 * focal})
-    return float(result.x)
+    coarse = focal * np.geomspace(0.8, 1.25, 11)
+    i = int(np.argmin(total(coarse)))
+    step = coarse[1] / coarse[0]
+    fine = coarse[i] * step ** np.linspace(-1, 1, 7)
+    costs = total(fine)
+    j = int(np.clip(np.argmin(costs), 1, len(fine) - 2))
+    # the parabola's vertex in log-focal through (j - 1, j, j + 1), equally spaced
+    c0, c1, c2 = costs[j - 1 : j + 2]
+    curvature = c0 - 2 * c1 + c2
+    offset = 0.5 * (c0 - c2) / curvature if curvature > 0 else 0.0
+    return float(fine[j] * (fine[1] / fine[0]) ** np.clip(offset, -1, 1))
 
 
 @dataclass
@@ -201,6 +242,7 @@ class VerifyTask:
     fundamental_only: bool = False
     match_options: MatchOptions | None = None
     sizes: tuple[tuple[int, int], tuple[int, int]] | None = None  # (width, height) of both images
+    fh: tuple | None = None  # F, mask, H, mask from the self-calibration pass (the same matches)
 
 
 def _points(database: str, image_id: int) -> np.ndarray:
@@ -208,19 +250,33 @@ def _points(database: str, image_id: int) -> np.ndarray:
 
 
 def guided_matches(p1, p2, desc1, desc2, F, max_error: float, opts: MatchOptions) -> np.ndarray:
-    """Mutual ratio-test matches among the descriptor pairs within ``max_error`` px (Sampson) of F."""
+    """Mutual ratio-test matches among the descriptor pairs within ``max_error`` px (Sampson) of F.
+
+    In float32, on coordinates divided by the largest one (F rescaled to match, unit norm), in blocks of
+    rows small enough for the caches: the Sampson test costs about as much as the descriptor product."""
     d1, d2 = unit_descriptors(desc1), unit_descriptors(desc2)
-    x1 = np.c_[p1, np.ones(len(p1))]
-    x2 = np.c_[p2, np.ones(len(p2))]
-    Fx1 = x1 @ F.T  # epipolar lines in image 2
-    Ftx2 = x2 @ F
+    s = max(float(np.abs(p1).max()), float(np.abs(p2).max()), 1.0)
+    S = np.diag([s, s, 1.0])  # x = S u
+    Fu = S @ F @ S
+    Fu /= np.linalg.norm(Fu)
+    u1 = np.c_[p1 / s, np.ones(len(p1))]
+    u2 = np.c_[p2 / s, np.ones(len(p2))]
+    lines2 = (u1 @ Fu.T).astype(np.float32)  # epipolar lines in image 2
+    lines1 = (u2 @ Fu).astype(np.float32)
+    e2 = np.float32((max_error / s) ** 2)
+    # Sampson: (u2ᵀ F u1)² < e² (|l2[:2]|² + |l1[:2]|²)
+    row_bound = e2 * (lines2[:, 0] ** 2 + lines2[:, 1] ** 2)
+    col_bound = e2 * (lines1[:, 0] ** 2 + lines1[:, 1] ** 2)
+    u2t, d2t = np.ascontiguousarray(u2.T, np.float32), np.ascontiguousarray(d2.T)
     best = BestMatches(len(d1), len(d2))
-    for start in range(0, len(d1), 1024):
-        rows = slice(start, start + 1024)
-        num = Fx1[rows] @ x2.T
-        den = (Fx1[rows, 0:1] ** 2 + Fx1[rows, 1:2] ** 2) + (Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)[None]
-        allowed = num**2 < max_error**2 * den  # Sampson distance below max_error
-        best.add(start, np.where(allowed, d1[rows] @ d2.T, -1.0).astype(np.float32))
+    for start in range(0, len(d1), 256):
+        rows = slice(start, start + 256)
+        num = lines2[rows] @ u2t
+        np.square(num, out=num)
+        num -= col_bound
+        similarity = d1[rows] @ d2t
+        similarity[num >= row_bound[rows, None]] = -1.0
+        best.add(start, similarity)
     out = best.matches(opts)
     return out[best.best_s[out[:, 0]] > -1]  # rows with no candidate near their epipolar line
 
@@ -250,11 +306,11 @@ def verify_pair(task: VerifyTask):
         if len(matches) < task.options.min_num_inliers:
             return None
         x1, x2 = p1[matches[:, 0]], p2[matches[:, 1]]
-        F, f_mask = estimate_fundamental(x1, x2, task.options)
-        _, h_mask = estimate_homography(x1, x2, task.options)
+        fh = fundamental_and_homography(x1, x2, task.options)
+        F, f_mask, _, h_mask = fh
         keep = np.nonzero(f_mask)[0][:: max(1, int(f_mask.sum()) // 300)]  # a sample for focal refinement
-        return F, int(f_mask.sum()), int(h_mask.sum()), x1[keep], x2[keep]
-    geom = verify_matches(p1, p2, matches, task.K1, task.K2, task.options)
+        return F, int(f_mask.sum()), int(h_mask.sum()), x1[keep], x2[keep], fh
+    geom = verify_matches(p1, p2, matches, task.K1, task.K2, task.options, task.fh)
     if (task.options.guided_matching and task.match_options is not None and geom.F is not None
             and geom.config in (CALIBRATED, UNCALIBRATED) and len(geom.inliers) < task.options.guided_below
             and not (task.sizes and epipole_inside(geom.F, *task.sizes, task.options.guided_epipole_margin))):
@@ -279,15 +335,16 @@ def clear(ws: Workspace) -> None:
                 db.update_camera(cam["camera_id"], np.array(cam["params"]), cam["prior_focal_length"])
 
 
-def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
-    """Self-calibrate each untrusted camera from the pairs inside it; updates the database."""
+def _self_calibrate(ctx, db, images, pairs) -> tuple[list[dict], dict]:
+    """Self-calibrate each untrusted camera from the pairs inside it; updates the database. Returns the
+    report and, per pair id, the F and H estimated on the way (the verification reuses them)."""
     opts = ctx.options.geometry
     cameras = db.cameras()
     untrusted = {cid for cid, cam in cameras.items() if not cam.prior_focal_length}
     camera_of = {im.image_id: im.camera_id for im in images}
-    report = []
+    report, estimated = [], {}
     if not opts.self_calibrate or not untrusted:
-        return report
+        return report, estimated
     tasks = [
         VerifyTask(str(ctx.workspace.database_path), a, b, None, None, opts, fundamental_only=True)
         for a, b in pairs
@@ -297,9 +354,12 @@ def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
     with ctx.progress(len(tasks), "self-calibration") as bar:
         for task, result in ctx.executor.map_unordered(verify_pair, tasks):
             bar.update()
-            if result is None or result[0] is None:
+            if result is None:
                 continue
-            F, n_f, n_h, x1, x2 = result
+            estimated[pair_id(task.image_id1, task.image_id2)] = result[5]
+            if result[0] is None:
+                continue
+            F, n_f, n_h, x1, x2, _ = result
             if n_f >= max(opts.min_num_inliers, 30) and n_h < opts.max_h_inlier_ratio * n_f:
                 per_camera[camera_of[task.image_id1]][0].append(F)
                 per_camera[camera_of[task.image_id1]][1].append(n_f)
@@ -316,7 +376,7 @@ def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
             entry["accepted"] = (found["cost"] < 0.05 and found["sharpness"] >= opts.self_calibration_sharpness
                                  and 0.35 * size < found["focal"] < 7.5 * size)
         if entry["accepted"]:
-            found["focal"] = refine_focal(points, weights, found["focal"], cam.width / 2.0, cam.height / 2.0, opts)
+            found["focal"] = refine_focal(ctx.executor, points, weights, found["focal"], cam.width / 2.0, cam.height / 2.0, opts)
             entry["refined_focal"] = found["focal"]
             db.update_camera(cid, with_focal(cam.model_id, cam.params, found["focal"]), True)
             ctx.log.info(f"[geometry] camera {cid}: self-calibrated focal {found['focal']:.1f} px "
@@ -326,7 +386,7 @@ def _self_calibrate(ctx, db, images, pairs) -> list[dict]:
                          f"({len(Fs)} pairs, sharpness {entry.get('sharpness', 0):.2f}); keeping the prior "
                          f"{K[0, 0]:.1f} px, to be refined by SfM")
         report.append(entry)
-    return report
+    return report, estimated
 
 
 def run(ctx) -> dict:
@@ -336,7 +396,7 @@ def run(ctx) -> dict:
         images = db.images()
         pairs = [pair_ids(pid) for pid in sorted(db.matched_pair_ids())]
         done = db.verified_pair_ids()
-        calibration = [] if done else _self_calibrate(ctx, db, images, pairs)
+        calibration, estimated = ([], {}) if done else _self_calibrate(ctx, db, images, pairs)
         cameras = db.cameras()
         camera_of = {im.image_id: im.camera_id for im in images}
 
@@ -350,7 +410,7 @@ def run(ctx) -> dict:
 
         todo = [
             VerifyTask(str(ws.database_path), a, b, K(a), K(b), opts, match_options=ctx.options.matches,
-                       sizes=(size(a), size(b)))
+                       sizes=(size(a), size(b)), fh=estimated.get(pair_id(a, b)))
             for a, b in pairs
             if pair_id(a, b) not in done
         ]
