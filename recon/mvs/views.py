@@ -120,12 +120,13 @@ def select_sources(views: list[DenseView], points: dict[int, np.ndarray], num_so
         ref.sources = [s for _, s in sorted(scores, reverse=True)[:num_sources]]
 
 
-def scene_planes(points: dict[int, np.ndarray], max_planes: int = 3, min_share: float = 0.05,
+def scene_planes(points: dict[int, np.ndarray], max_planes: int = 4, min_share: float = 0.03,
                  seed: int = 0) -> list[tuple[np.ndarray, float]]:
     """Up to ``max_planes`` planes (unit normal n, offset c: nᵀX = c, world frame) that many sparse
     points lie on — the ground, façades — by sequential RANSAC over point triples: inliers within 0.3 %
     of the scene's extent (1st–99th percentile box), each plane holding at least ``min_share`` of the
-    points."""
+    points. A ground seen at a grazing angle is triangulated poorly in height: on the synthetic
+    building it holds 6 % of the sparse points (true cameras) but only 4 % within the band."""
     if len(points) < 50:
         return []
     X = np.stack(list(points.values()))
@@ -151,7 +152,9 @@ def scene_planes(points: dict[int, np.ndarray], max_planes: int = 3, min_share: 
         centre = left[inliers].mean(0)
         n = np.linalg.svd(left[inliers] - centre)[2][-1]  # least-squares normal of the inliers
         planes.append((n, float(n @ centre)))
-        left = left[~inliers]
+        # the plane's noisier points go with it (three times the band), or they come back as a second
+        # copy of it a few degrees off
+        left = left[np.abs(left @ n - n @ centre) >= 3 * threshold]
     return planes
 
 

@@ -219,6 +219,26 @@ def test_glb_passes_the_khronos_validator(dense_run, tmp_path_factory):
     assert result.returncode == 0 and report["errors"] == 0, report
 
 
+def test_scene_planes_find_a_noisy_ground_and_no_copy_of_a_plane():
+    """Like the building's true-camera sparse model: a façade with most points, a side wall, and a
+    ground with 6 % of the points triangulated poorly in height (σ 4 cm: about half within the band)."""
+    from recon.mvs.views import scene_planes
+
+    rng = np.random.default_rng(0)
+    u = lambda n, lo, hi: rng.uniform(lo, hi, n)  # noqa: E731
+    facade = np.c_[u(2600, -2.5, 2.5), -1 + rng.normal(0, 0.01, 2600), u(2600, 0, 3)]
+    side = np.c_[2.5 + rng.normal(0, 0.01, 220), u(220, -1, 1), u(220, 0, 3)]
+    ground = np.c_[u(200, -4, 3), u(200, -5, 0.8), np.abs(rng.normal(0, 0.04, 200))]
+    clutter = np.c_[u(300, -4, 3), u(300, -5, 1), u(300, 0, 4)]
+    X = np.concatenate([facade, side, ground, clutter])
+    planes = scene_planes(dict(enumerate(X)))
+    normals = np.array([n for n, _ in planes])
+    assert any(abs(n[2]) > 0.99 for n in normals), planes  # the ground
+    assert any(abs(n[1]) > 0.99 for n in normals) and any(abs(n[0]) > 0.99 for n in normals), planes
+    cos = np.abs(normals @ normals.T)[np.triu_indices(len(normals), 1)]
+    assert np.all(cos < np.cos(np.radians(10))), planes
+
+
 def test_a_grazing_ground_is_swept_by_its_own_plane_family(synthetic_scene):
     """The building's ground, seen at 88° from the optical axis: fronto-parallel windows warp too
     much across views (measured 82–85 % of its pixels within 1 %); the plane family found from the
