@@ -47,3 +47,18 @@ def test_analytic_jacobians_match_finite_differences(model):
         d[k] = eps
         num = (project(X, unified + d) - project(X, unified - d)) / (2 * eps)
         np.testing.assert_allclose(J_P[:, :, k], num, rtol=1e-5, atol=1e-5)
+
+
+def test_integer_centred_moves_the_principal_point_half_a_pixel():
+    """A point projecting to the centre of pixel (3, 4) is at (3.5, 4.5) with our K and at (3, 4) with
+    OpenCV's, as cv2.projectPoints gives from the converted K."""
+    import cv2
+
+    from recon.camera import integer_centred
+
+    K = np.array([[500.0, 0, 320.0], [0, 510.0, 240.0], [0, 0, 1]])
+    X = np.array([[(3.5 - 320.0) / 500.0, (4.5 - 240.0) / 510.0, 1.0]]) * 2.0
+    ours = (K @ X[0])[:2] / X[0, 2]
+    theirs, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), integer_centred(K), None)
+    assert np.allclose(ours, [3.5, 4.5]) and np.allclose(theirs.ravel(), [3.0, 4.0])
+    assert K[0, 2] == 320.0 and K[1, 2] == 240.0  # the given K is not changed

@@ -56,6 +56,15 @@ def calibration_matrix(model_id_: int, params) -> np.ndarray:
     return np.array([[fx, 0, p["cx"]], [0, fy, p["cy"]], [0, 0, 1.0]])
 
 
+def integer_centred(K: np.ndarray) -> np.ndarray:
+    """K with pixel centres at +0.5 (COLMAP's convention, ours) → K with centres at integers (OpenCV's
+    and Open3D's): the principal point moves by half a pixel."""
+    K = np.array(K, np.float64)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
 def with_focal(model_id_: int, params, focal: float) -> np.ndarray:
     """Copy of ``params`` with the focal length(s) replaced by ``focal``."""
     names = CAMERA_MODELS[MODEL_NAMES[model_id_]][1]

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from recon import ReconError
+from recon.camera import integer_centred
 from recon.io.ply import read_mesh, read_point_cloud, write_mesh
 
 
@@ -157,9 +158,7 @@ def tsdf_mesh(views, voxel: float, depth_max: float):
                                          block_count=50000, device=device)
     for v in views:
         depth = np.where(np.isfinite(v.depth), v.depth, 0).astype(np.float32)
-        K = np.array(v.K, np.float64)
-        K[0, 2] -= 0.5  # Open3D: pixel centres at integers
-        K[1, 2] -= 0.5
+        K = integer_centred(v.K)  # Open3D: pixel centres at integers
         extrinsic = np.eye(4)
         extrinsic[:3, :3], extrinsic[:3, 3] = v.R, v.t
         d = o3d.t.geometry.Image(o3c.Tensor(depth))

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from recon.camera import integer_centred
 from recon.stereo.sgm import aggregate, winner_take_all
 
 COST_LEVELS = 63  # quantised cost: (1 − NCC) / 2 × COST_LEVELS
@@ -35,14 +36,6 @@ class PlaneSweepOptions:
     uniqueness: float = 0.02
     min_texture: float = 1.5   # grey-level std over the window
     single_source_penalty: float = 0.05  # cost (½(1 − NCC)) added where one source only sees a pixel
-
-
-def _opencv_K(K: np.ndarray) -> np.ndarray:
-    """COLMAP pixel convention (centres at +0.5) → OpenCV's (centres at integers)."""
-    K = np.array(K, np.float64)
-    K[0, 2] -= 0.5
-    K[1, 2] -= 0.5
-    return K
 
 
 def plane_homography(K_ref, K_src, R_rel, t_rel, depth: float, normal=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -97,7 +90,7 @@ def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, sources: list[tuple[np.ndarr
     win = options.window
     mean_r = _box(ref, win)
     std_r = np.sqrt(np.maximum(_box(ref * ref, win) - mean_r * mean_r, 0))
-    Kr = _opencv_K(K_ref)
+    Kr = integer_centred(K_ref)
     rows, cols = np.mgrid[0:h, 0:w]
     rays = np.stack([cols, rows, np.ones_like(cols)], -1).astype(np.float64) @ np.linalg.inv(Kr).T
     depth = np.full((h, w), np.inf, np.float32)
@@ -128,7 +121,7 @@ def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, optio
         best = second = None
         seen = np.zeros((h, w), np.uint8)  # sources that see the pixel on this plane
         for s, (img, K_src, R_rel, t_rel) in enumerate(sources):
-            H = plane_homography(Kr, _opencv_K(K_src), R_rel, t_rel, 1.0 / inverse_c, normal)
+            H = plane_homography(Kr, integer_centred(K_src), R_rel, t_rel, 1.0 / inverse_c, normal)
             flags = cv2.WARP_INVERSE_MAP
             warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR | flags)
             # where the source sees the pixel (a warped mask: box filters would spread NaN borders)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from recon.mvs.planesweep import _opencv_K
+from recon.camera import integer_centred
 
 
 @dataclass
@@ -47,7 +47,7 @@ def pair_depth(ref: np.ndarray, K_ref: np.ndarray, src: np.ndarray, K_src: np.nd
     """Depth (H×W float32, inf where unknown) of the reference from one rectified pair (uint8 grey),
     or None when the pair needs more than ``max_disparities`` (too wide a baseline for SGBM)."""
     h, w = ref.shape
-    Kr, Ks = _opencv_K(K_ref), _opencv_K(K_src)
+    Kr, Ks = integer_centred(K_ref), integer_centred(K_src)
     size = (w, h)
     R1, R2, P1, P2 = _rectify(Kr, Ks, np.asarray(R_rel, float), np.asarray(t_rel, float), size)
     vertical = abs(P2[1, 3]) > abs(P2[0, 3])
