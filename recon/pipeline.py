@@ -53,6 +53,11 @@ class Stage:
     run: Callable[[Context], dict]
     clear: Callable[[Workspace], None]
     extra_fingerprint: Callable[[Context], object] | None = None
+    outputs: tuple[str, ...] = ()  # files (workspace-relative) it may write; those it did are recorded
+
+
+def _written(stage: Stage, ws: Workspace) -> list[str]:
+    return [name for name in stage.outputs if (ws.root / name).exists()]
 
 
 def _stages() -> list[Stage]:
@@ -61,18 +66,21 @@ def _stages() -> list[Stage]:
     from recon.mvs import stage as mvs
     from recon.sfm import stage as sfm
 
+    db = "database.db"
     return [
-        Stage("ingest", "ingest", ingest.run, ingest.clear, extra_fingerprint=ingest.folder_listing),
-        Stage("features", "features", extract.run, extract.clear),
-        Stage("pairs", "pairs", pairs.run, pairs.clear, extra_fingerprint=pairs.pairs_file_digest),
-        Stage("matches", "matches", match.run, match.clear),
-        Stage("geometry", "geometry", verify.run, verify.clear),
-        Stage("sfm", "sfm", sfm.run, sfm.clear),
-        Stage("dense", "dense", mvs.run, mvs.clear),
-        Stage("fusion", "fusion", mvs.run_fusion, mvs.clear_fusion),
-        Stage("mesh", "mesh", mesh.run, mesh.clear),
-        Stage("export", None, mesh.run_export, mesh.clear_exports),
-        Stage("report", None, report.run, report.clear),
+        Stage("ingest", "ingest", ingest.run, ingest.clear, extra_fingerprint=ingest.folder_listing,
+              outputs=(db, "ingest.json")),
+        Stage("features", "features", extract.run, extract.clear, outputs=(db,)),
+        Stage("pairs", "pairs", pairs.run, pairs.clear, extra_fingerprint=pairs.pairs_file_digest,
+              outputs=("pairs.txt",)),
+        Stage("matches", "matches", match.run, match.clear, outputs=(db,)),
+        Stage("geometry", "geometry", verify.run, verify.clear, outputs=(db,)),
+        Stage("sfm", "sfm", sfm.run, sfm.clear, outputs=("sparse/0/images.bin", "sparse/0/points3D.bin")),
+        Stage("dense", "dense", mvs.run, mvs.clear, outputs=("dense/views.json",)),
+        Stage("fusion", "fusion", mvs.run_fusion, mvs.clear_fusion, outputs=("dense/fused.ply",)),
+        Stage("mesh", "mesh", mesh.run, mesh.clear, outputs=("mesh/mesh.ply", "mesh/mesh_closed.ply")),
+        Stage("export", None, mesh.run_export, mesh.clear_exports, outputs=("mesh/mesh.glb", "mesh/mesh.obj")),
+        Stage("report", None, report.run, report.clear, outputs=("report.html",)),
     ]
 
 
@@ -137,6 +145,10 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
     for index, stage in enumerate(stages):
         fp = fingerprint(stage, ctx, upstream)
         record = state.get(stage.name)
+        lost = [name for name in (record or {}).get("outputs", []) if not (ws.root / name).exists()]
+        if lost and record["fingerprint"] == fp and record["status"] == "done":
+            log.warning(f"[{stage.name}] {', '.join(lost)} missing: running it again, and the stages after it")
+            record = None
         if record and record["fingerprint"] == fp and record["status"] == "done":
             log.info(f"[{stage.name}] up to date (cached)")
             summary["stages"].setdefault(stage.name, {})["status"] = "cached"
@@ -162,7 +174,7 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
             ws.write_summary(summary)
             raise
         wall = time.perf_counter() - t0
-        state[stage.name].update(status="done", ended=now())
+        state[stage.name].update(status="done", ended=now(), outputs=_written(stage, ws))
         ws.write_state(state)
         summary["stages"][stage.name] = {
             "status": "done",

@@ -50,6 +50,13 @@ def test_rerun_skips_finished_stages(tmp_path):
                   "report"):
         assert first[stage]["status"] == "done"
         assert second[stage]["status"] == "cached"
+    # an output deleted by hand: its stage runs again, and the ones after it
+    (tmp_path / "ws" / "dense" / "fused.ply").unlink()
+    run_recon(imgs, tmp_path / "ws", workers=1, until=None, overrides=small)
+    third = summary(tmp_path / "ws")
+    assert [third[s]["status"] for s in ("sfm", "dense")] == ["cached"] * 2
+    assert [third[s]["status"] for s in ("fusion", "mesh", "export", "report")] == ["done"] * 4
+    assert (tmp_path / "ws" / "dense" / "fused.ply").exists()
 
 
 def test_option_change_reruns_that_stage_and_after(tmp_path):
