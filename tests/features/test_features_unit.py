@@ -59,9 +59,40 @@ def test_upright_features_have_zero_orientation():
     assert np.allclose(kps[:, 3], 0, atol=1e-5) and np.allclose(kps[:, 4], 0, atol=1e-5)
 
 
-def test_max_num_features_is_a_hard_cap():
+def test_max_num_features_caps_locations_keeping_the_largest_with_all_their_orientations():
+    """As COLMAP's SIFT: at most ``max_num_features`` locations (OpenCV gives one keypoint per
+    orientation), the largest scales, each with every orientation it has."""
+    all_kps, _ = sift_features(blobs_image(), FeatureOptions())
     kps, desc = sift_features(blobs_image(), FeatureOptions(max_num_features=40))
-    assert len(kps) == len(desc) <= 40
+    scale = lambda k: np.hypot(k[:, 2], k[:, 4])  # noqa: E731
+    location = lambda k: np.c_[k[:, :2], np.round(scale(k), 3)]  # noqa: E731  (x, y exact: one detection)
+    kept, per_location = np.unique(location(kps), axis=0, return_counts=True)
+    every, per_location_all = np.unique(location(all_kps), axis=0, return_counts=True)
+    assert len(kps) == len(desc) and len(kept) == 40 and len(every) > 40
+    assert scale(kps).min() >= np.sort(every[:, 2])[::-1][39] - 1e-3  # none below the 40th largest
+    for loc, n in zip(kept, per_location):  # every orientation of a kept location
+        assert n == per_location_all[np.all(every == loc, axis=1)][0]
+    assert per_location.max() >= 2
+
+
+def test_a_large_image_with_enough_locations_at_half_size_is_detected_there():
+    """Above 2 MP, when the image at half size has the cap's locations, the full size's doubled octave
+    would be capped away: the keypoints come from the half-size image, in full-size pixels, at the
+    same positions as the full size's largest ones."""
+    import cv2
+
+    from recon.features.extract import _large_image_features
+
+    img = cv2.resize(np.tile(blobs_image(seed=3), (3, 3)), (2400, 1800), interpolation=cv2.INTER_CUBIC)
+    kps, _ = sift_features(img, FeatureOptions(max_num_features=300))
+    _, _, processed = _large_image_features(cv2.SIFT_create(), img, 300)
+    assert processed.shape == (900, 1200)
+    assert len(np.unique(kps[:, :2], axis=0)) == 300
+    assert kps[:, 0].max() > 2000 and kps[:, 1].max() > 1500  # full-size pixels
+    # most of the kept locations are found within a pixel among those of a full-size detection
+    all_full, _ = sift_features(img, FeatureOptions(max_num_features=100_000))
+    d = np.linalg.norm(kps[:, None, :2] - all_full[None, :, :2], axis=2).min(1)
+    assert np.mean(d < 1.0) > 0.8, np.mean(d < 1.0)
 
 
 @pytest.mark.parametrize("matcher", ["brute", "flann"])
