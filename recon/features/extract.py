@@ -33,6 +33,7 @@ class ExtractTask:
 # above it the descriptors of every candidate cost more (sceaux, 6 MP, 44 000 candidates for 8192).
 ONE_PASS_MAX_PIXELS = 2_000_000
 
+
 def sift_features(gray: np.ndarray, opts: FeatureOptions) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints (N, 6) float32 in COLMAP layout, in ``gray``'s pixels, and uint8 descriptors (N, 128).
     ``gray`` is the full-size image; it is processed at ``max_image_size``."""

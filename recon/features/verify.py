@@ -376,7 +376,8 @@ def _self_calibrate(ctx, db, images, pairs) -> tuple[list[dict], dict]:
             entry["accepted"] = (found["cost"] < 0.05 and found["sharpness"] >= opts.self_calibration_sharpness
                                  and 0.35 * size < found["focal"] < 7.5 * size)
         if entry["accepted"]:
-            found["focal"] = refine_focal(ctx.executor, points, weights, found["focal"], cam.width / 2.0, cam.height / 2.0, opts)
+            found["focal"] = refine_focal(ctx.executor, points, weights, found["focal"], cam.width / 2.0,
+                                          cam.height / 2.0, opts)
             entry["refined_focal"] = found["focal"]
             db.update_camera(cid, with_focal(cam.model_id, cam.params, found["focal"]), True)
             ctx.log.info(f"[geometry] camera {cid}: self-calibrated focal {found['focal']:.1f} px "
