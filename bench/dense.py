@@ -9,8 +9,8 @@ stages, timed (wall, peak memory of the driver and of the workers), the fused po
 two clouds against each other at 0.5 % of the scene extent). On temple: the fraction of fused points
 inside the object's bounding box from its README, after a Sim(3) of our cameras onto the true ones.
 On synthetic scenes: F1 at 0.5 % of the extent of the fused cloud and of the mesh, with our own SfM
-poses and with the true ones (points triangulated by pycolmap from our matches); the share of
-textured pixels within 1 % of the true depth is asserted by tests/mvs/test_dense.py.
+poses and with the true ones (points triangulated by pycolmap from our matches), and per view the
+share of textured pixels within 1 % of the true depth (also asserted by tests/mvs/test_dense.py).
 The OpenMVS anchor (DensifyPointCloud on fountain at 768×512 on these 2 cores: 164 s, 568 000 points,
 358 MB) comes from the dense issue; it is not rerun here.
 """
@@ -193,6 +193,45 @@ def dense_fusion_mesh(ws, overrides=()) -> dict:
     return counts
 
 
+def depth_shares(ws, scene: Path) -> dict[str, float]:
+    """Per view: the share of its textured pixels with a true depth (grey std > 1.5 over 7×7, as the
+    tests) that get a point of our depth map within 1 % of the true depth — our pixels carried into the
+    true camera by the Sim(3) of our camera centres onto the true ones, so it holds for our SfM poses."""
+    import cv2
+
+    from datasets.synthetic import load_views
+    from recon.geometry import umeyama
+    from recon.io.maps import read_pfm
+    from recon.mvs.fusion import backproject
+    from recon.mvs.stage import load_depth_views
+
+    names, views, _ = load_depth_views(ws)
+    truth = {v.name: v for v in load_views(scene)}
+    ours_c = np.array([-v.R.T @ v.t for v in views])
+    true_c = np.array([-truth[n].R.T @ truth[n].t for n in names])
+    s, R_a, t_a = umeyama(ours_c, true_c)
+    shares = {}
+    for name, view in zip(names, views):
+        gt = read_pfm(scene / "gt" / "depth" / f"{Path(name).stem}.pfm")
+        gray = cv2.imread(str(scene / "images" / name), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+        std = np.sqrt(np.maximum(cv2.blur(gray**2, (7, 7)) - cv2.blur(gray, (7, 7)) ** 2, 0))
+        textured = np.isfinite(gt) & (std > 1.5)
+        rows, cols = np.nonzero(np.isfinite(view.depth))
+        X = s * backproject(view, rows, cols) @ R_a.T + t_a  # in the true world
+        true = truth[name]
+        Xc = X @ true.R.T + true.t
+        q = Xc @ true.K.T
+        u, v = np.floor(q[:, 0] / q[:, 2]).astype(int), np.floor(q[:, 1] / q[:, 2]).astype(int)
+        inside = (Xc[:, 2] > 0) & (u >= 0) & (u < gt.shape[1]) & (v >= 0) & (v < gt.shape[0])
+        u, v, z = u[inside], v[inside], Xc[inside, 2]
+        with np.errstate(invalid="ignore"):
+            close = np.abs(z - gt[v, u]) < 0.01 * gt[v, u]
+        good = np.zeros(gt.shape, bool)
+        good[v[close], u[close]] = True
+        shares[name] = float((good & textured).sum() / max(textured.sum(), 1))
+    return shares
+
+
 def score(name: str, label: str, ws, scene: Path, tmp: Path) -> None:
     """F1 of the fused cloud and of the mesh (sampled) against the scene's truth at 0.5 % of its extent."""
     import trimesh
@@ -217,6 +256,10 @@ def score(name: str, label: str, ws, scene: Path, tmp: Path) -> None:
         r = json.loads(out.read_text())
         print(f"synthetic {name} ({label}) {kind}: F1 {r['f1'][0]:.3f} (accuracy {r['accuracy'][0]:.3f}, "
               f"completeness {r['completeness'][0]:.3f}) at {0.005 * extent:.4f} m", flush=True)
+    shares = np.array(list(depth_shares(ws, scene).values()))
+    print(f"synthetic {name} ({label}) depth maps: textured pixels within 1 % of the true depth per view: "
+          f"min {shares.min():.3f}, median {np.median(shares):.3f}, {int((shares >= 0.8).sum())} of {len(shares)} "
+          f"views ≥ 0.8", flush=True)
 
 
 def main() -> int:

@@ -159,13 +159,15 @@ def scene_planes(points: dict[int, np.ndarray], max_planes: int = 4, min_share: 
 
 
 def slanted_planes(view: DenseView, planes: list[tuple[np.ndarray, float]], points: dict[int, np.ndarray],
-                   max_planes: int = 2, min_slant: float = 60.0, min_support: int = 20,
+                   max_planes: int = 2, min_slant: float = 60.0, min_support: int = 10,
                    margin: float = 0.2) -> list[tuple[np.ndarray, tuple[float, float]]]:
     """The scene planes a view sees at a grazing angle (normal more than ``min_slant`` degrees from its
     optical axis) with at least ``min_support`` of its sparse points on them, most supported first and
     none within 10° of another, as plane families for its sweep: [(unit normal n in the camera frame,
     range of nᵀX over the view's points on the plane, widened by ``margin``)]. Up to about 60° the
-    fronto-parallel windows still correlate, and each family costs a sweep."""
+    fronto-parallel windows still correlate, and each family costs a sweep. ``min_support`` 10: the
+    synthetic building's two end views see the ground with 15 and 18 sparse points; without its family
+    70–80 % of their textured pixels were within 1 % of the true depth, with it 92–95 %."""
     if not planes or len(view.point_ids) < min_support:
         return []
     Xw = np.stack([points[i] for i in view.point_ids])
