@@ -167,7 +167,7 @@ def slanted_planes(view: DenseView, planes: list[tuple[np.ndarray, float]], poin
     range of nᵀX over the view's points on the plane, widened by ``margin``)]. Up to about 60° the
     fronto-parallel windows still correlate, and each family costs a sweep. ``min_support`` 10: the
     synthetic building's two end views see the ground with 15 and 18 sparse points; without its family
-    70–80 % of their textured pixels were within 1 % of the true depth, with it 92–95 %."""
+    68–80 % of their textured pixels were within 1 % of the true depth, with it 92–95 %."""
     if not planes or len(view.point_ids) < min_support:
         return []
     Xw = np.stack([points[i] for i in view.point_ids])
