@@ -64,6 +64,10 @@ class MatchOptions:
     cross_check: bool = True
     matcher: str = "auto"  # auto | brute | flann
     flann_min_features: int = 20000  # auto: FLANN when both images have more descriptors than this
+    coarse_features: int = 1024  # images with twice as many: first match these largest-scale ones (0: never)
+    coarse_min_inliers: int = 30  # ... whose fundamental matrix needs this many inliers to guide the rest
+    guided_max_error: float = 4.0  # Sampson distance (px) from the epipolar line of a guided match
+    guided_epipole_margin: float = 0.5  # no guiding when an epipole is within the image grown by this
 
 
 @dataclass

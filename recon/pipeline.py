@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import json
 import logging
 import sys
@@ -60,12 +61,21 @@ def _written(stage: Stage, ws: Workspace) -> list[str]:
     return [name for name in stage.outputs if (ws.root / name).exists()]
 
 
+def _lazy(module: str, name: str) -> Callable:
+    """``module.name``, imported on the first call: a run up to the matches does not import SfM (0.4 s)."""
+
+    def call(*args):
+        return getattr(importlib.import_module(module), name)(*args)
+
+    call.__qualname__ = f"{module}.{name}"
+    return call
+
+
 def _stages() -> list[Stage]:
     from recon import ingest, mesh, report
     from recon.features import extract, match, pairs, verify
-    from recon.mvs import stage as mvs
-    from recon.sfm import stage as sfm
 
+    sfm, mvs = "recon.sfm.stage", "recon.mvs.stage"
     db = "database.db"
     return [
         Stage("ingest", "ingest", ingest.run, ingest.clear, extra_fingerprint=ingest.folder_listing,
@@ -75,9 +85,11 @@ def _stages() -> list[Stage]:
               outputs=("pairs.txt",)),
         Stage("matches", "matches", match.run, match.clear, outputs=(db,)),
         Stage("geometry", "geometry", verify.run, verify.clear, outputs=(db,)),
-        Stage("sfm", "sfm", sfm.run, sfm.clear, outputs=("sparse/0/images.bin", "sparse/0/points3D.bin")),
-        Stage("dense", "dense", mvs.run, mvs.clear, outputs=("dense/views.json",)),
-        Stage("fusion", "fusion", mvs.run_fusion, mvs.clear_fusion, outputs=("dense/fused.ply",)),
+        Stage("sfm", "sfm", _lazy(sfm, "run"), _lazy(sfm, "clear"),
+              outputs=("sparse/0/images.bin", "sparse/0/points3D.bin")),
+        Stage("dense", "dense", _lazy(mvs, "run"), _lazy(mvs, "clear"), outputs=("dense/views.json",)),
+        Stage("fusion", "fusion", _lazy(mvs, "run_fusion"), _lazy(mvs, "clear_fusion"),
+              outputs=("dense/fused.ply",)),
         Stage("mesh", "mesh", mesh.run, mesh.clear, outputs=("mesh/mesh.ply", "mesh/mesh_closed.ply")),
         Stage("export", None, mesh.run_export, mesh.clear_exports, outputs=("mesh/mesh.glb", "mesh/mesh.obj")),
         Stage("report", None, report.run, report.clear, outputs=("report.html",)),
@@ -155,9 +167,11 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
             upstream = fp
             continue
         if record is None or record["fingerprint"] != fp:
-            # new inputs or options: this stage and everything after it start again
+            # new inputs or options: this stage and everything after it start again (a stage with no
+            # record has written nothing: the state records it before it runs)
             for later in stages[index:]:
-                later.clear(ws)
+                if later.name in state:
+                    later.clear(ws)
                 state.pop(later.name, None)
                 summary["stages"].pop(later.name, None)
         resumed = bool(record and record["fingerprint"] == fp)

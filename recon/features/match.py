@@ -2,7 +2,9 @@
 
 Distances are COLMAP's: the angle (radians) between unit descriptors. ``brute`` computes the
 similarity matrix with one BLAS product per block of rows; ``flann`` uses OpenCV's KD-trees, for
-images with very many features.
+images with very many features. Pairs of images with many features go coarse to fine: all of image 1
+against the largest scales of image 2, F from those matches, then only the descriptors near each
+other's epipolar lines (``coarse_to_fine_matches``); where no F is trusted, all against all.
 """
 
 from __future__ import annotations
@@ -36,15 +38,27 @@ class BestMatches:
         self.second_s = np.full(n, -1.0, np.float32)
         self.col_best_s = np.full(m, -np.inf, np.float32)
 
-    def add(self, start: int, s: np.ndarray) -> None:
-        """Rows ``start : start + len(s)`` of the similarity matrix (overwritten)."""
-        rows = np.arange(len(s))
+    def add(self, rows, s: np.ndarray, col_start: int = 0) -> None:
+        """The similarities ``s`` (overwritten) of ``rows`` (a slice or indices) against the columns
+        ``col_start : col_start + s.shape[1]``; rows added again with other columns are merged."""
+        k = np.arange(len(s))
         j = s.argmax(axis=1)
-        top = s[rows, j]
-        np.maximum(self.col_best_s, s.max(axis=0), out=self.col_best_s)
-        s[rows, j] = -np.inf  # the second best is the best of the rest
-        block = slice(start, start + len(s))
-        self.best_j[block], self.best_s[block], self.second_s[block] = j, top, s.max(axis=1)
+        top = s[k, j]
+        cols = self.col_best_s[col_start : col_start + s.shape[1]]
+        np.maximum(cols, s.max(axis=0), out=cols)
+        s[k, j] = -np.inf  # the second best is the best of the rest
+        second = s.max(axis=1)
+        best, runner_up = self.best_s[rows], self.second_s[rows]
+        better = top > best
+        self.second_s[rows] = np.where(better, np.maximum(best, second), np.maximum(runner_up, top))
+        self.best_j[rows] = np.where(better, col_start + j, self.best_j[rows])
+        self.best_s[rows] = np.maximum(top, best)
+
+    def add_products(self, d1: np.ndarray, d2: np.ndarray, col_start: int = 0) -> None:
+        """All rows ``d1`` against the columns ``d2`` (unit float32 rows), placed at ``col_start``."""
+        d2t = np.ascontiguousarray(d2.T)
+        for start in range(0, len(d1), _BLOCK):
+            self.add(slice(start, start + _BLOCK), d1[start : start + _BLOCK] @ d2t, col_start)
 
     def matches(self, opts: MatchOptions) -> np.ndarray:
         mutual = self.best_s >= self.col_best_s[self.best_j]
@@ -56,8 +70,7 @@ def match_brute(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarra
     if len(d1) < 2 or len(d2) < 2:
         return np.zeros((0, 2), np.uint32)
     best = BestMatches(len(d1), len(d2))
-    for start in range(0, len(d1), _BLOCK):
-        best.add(start, d1[start : start + _BLOCK] @ d2.T)
+    best.add_products(d1, d2)
     return best.matches(opts)
 
 
@@ -90,6 +103,115 @@ def match_filter(best_j, best_s, second_s, mutual, opts: MatchOptions) -> np.nda
     return np.stack([i, best_j[i]], axis=1).astype(np.uint32)
 
 
+def guided_matches(p1, p2, d1, d2, F, max_error: float, opts: MatchOptions,
+                   reference: BestMatches | None = None, reference_cols: np.ndarray | None = None) -> np.ndarray:
+    """Mutual ratio-test matches among the (unit) descriptor pairs within ``max_error`` px (Sampson) of F.
+
+    Only descriptor pairs near each other's epipolar lines are compared: the points of image 2 are
+    sorted along the pencil of epipolar lines (by angle about the epipole, or by offset when the
+    lines are parallel), and each block of image-1 points, sorted the same way, is compared with the
+    slice of image 2 that its lines' bands can reach; the Sampson test then picks the candidates. On
+    coordinates divided by the largest one (F rescaled to match), in float32.
+
+    ``reference``: each row's best and second-best similarity among the columns ``reference_cols`` of
+    image 2, wherever they lie: the ratio test then also holds against those, not only against the
+    candidates near the line. Alone, that test passes features common along a line: on fountain, 91 %
+    of the verified inliers were within 1 px of the true epipolar lines (94 % with the reference, 95 %
+    all against all) and the self-calibrated focal was 2.3 % off (0.03 % with it)."""
+    s = max(float(np.abs(p1).max()), float(np.abs(p2).max()), 1.0)
+    S = np.diag([s, s, 1.0])  # x = S u
+    Fu = S @ F @ S
+    Fu /= np.linalg.norm(Fu)
+    u1 = np.c_[p1 / s, np.ones(len(p1))]
+    u2 = np.c_[p2 / s, np.ones(len(p2))]
+    lines2 = u1 @ Fu.T  # epipolar lines in image 2
+    lines1 = u2 @ Fu
+    e2 = (max_error / s) ** 2
+    # Sampson: (u2ᵀ F u1)² < e² (|l2[:2]|² + |l1[:2]|²), i.e. a distance to the line in image 2 below
+    # e √(1 + |l1[:2]|² / |l2[:2]|²): bounded per row with the largest |l1[:2]|
+    norm2 = np.maximum(np.hypot(lines2[:, 0], lines2[:, 1]), 1e-300)
+    tolerance = np.sqrt(e2 * (1 + (lines1[:, 0] ** 2 + lines1[:, 1] ** 2).max() / norm2**2))
+    point_key, line_key, halfwidth = _pencil_keys(Fu, u2[:, :2], lines2, tolerance)
+    cols = np.argsort(point_key)
+    keys = point_key[cols]
+    u2c = u2[cols].astype(np.float32)
+    d2c = d2[cols]
+    col_bound = (e2 * (lines1[cols, 0] ** 2 + lines1[cols, 1] ** 2)).astype(np.float32)
+    row_bound = e2 * (lines2[:, 0] ** 2 + lines2[:, 1] ** 2)
+    lines2 = lines2.astype(np.float32)
+
+    best = BestMatches(len(d1), len(d2))  # columns in sorted order
+    rows_sorted = np.argsort(line_key)
+    lo_all = np.searchsorted(keys, line_key - halfwidth, "left")
+    hi_all = np.searchsorted(keys, line_key + halfwidth, "right")
+    for start in range(0, len(d1), 128):
+        rows = rows_sorted[start : start + 128]
+        lo, hi = int(lo_all[rows].min()), int(hi_all[rows].max())
+        if hi <= lo:
+            continue
+        num = lines2[rows] @ u2c[lo:hi].T
+        np.square(num, out=num)
+        num -= col_bound[lo:hi]
+        similarity = d1[rows] @ d2c[lo:hi].T
+        similarity[num >= row_bound[rows, None]] = -1.0
+        best.add(rows, similarity, lo)
+    best_j = cols[best.best_j]
+    mutual = best.best_s >= best.col_best_s[best.best_j]
+    second = best.second_s
+    if reference is not None:  # the reference's second best where its best is this candidate
+        same = reference_cols[reference.best_j] == best_j
+        second = np.maximum(second, np.where(same, reference.second_s, reference.best_s))
+    out = match_filter(best_j, best.best_s, second, mutual, opts)
+    return out[best.best_s[out[:, 0]] > -1]  # rows with no candidate near their epipolar line
+
+
+def _half_turn(angle: np.ndarray) -> np.ndarray:
+    """Angles (radians) taken modulo π into [-π/2, π/2]."""
+    return np.angle(np.exp(2j * angle)) / 2
+
+
+def _pencil_keys(Fu, points2, lines2, tolerance):
+    """A key along the pencil of epipolar lines in image 2 for each point, and for each line its key and
+    the half-width (in keys) of its band of ``tolerance`` (distance): the angle about the epipole,
+    measured from the direction of the points' centroid, or the offset across parallel lines."""
+    _, _, Vt = np.linalg.svd(Fu.T)
+    epipole = Vt[-1]  # F^T e2 = 0: the epipole of image 2
+    centre = points2.mean(axis=0)
+    spread = float(np.abs(points2 - centre).max()) + 1e-12
+    if abs(epipole[2]) * 1e6 * spread > np.hypot(*epipole[:2]):  # closer than a million spreads
+        e = epipole[:2] / epipole[2]
+        axis = np.arctan2(*(centre - e)[::-1])
+        # directions modulo π: a line through the epipole holds the points on both sides of it
+        point_key = _half_turn(np.arctan2(points2[:, 1] - e[1], points2[:, 0] - e[0]) - axis)
+        line_key = _half_turn(np.arctan2(lines2[:, 0], -lines2[:, 1]) - axis)
+        r_min = max(float(np.hypot(*(points2 - e).T).min()), 1e-12)
+        halfwidth = np.arcsin(np.minimum(1.0, tolerance / r_min))
+        # a band reaching past ±π/2 would wrap round: such rows are compared with every point
+        halfwidth[(tolerance >= r_min) | (np.abs(line_key) + halfwidth > np.pi / 2)] = np.pi
+        return point_key, line_key, halfwidth
+    direction = epipole[:2] / np.hypot(*epipole[:2])
+    normal = np.array([-direction[1], direction[0]])
+    # a line (a, b, c) with (a, b) ∥ normal: its points x have normal · x = -c / (normal · (a, b))
+    return points2 @ normal, -lines2[:, 2] / (lines2[:, :2] @ normal), tolerance
+
+
+def epipole_inside(F: np.ndarray, size1, size2, margin: float) -> bool:
+    """Whether an epipole of F lies within its image grown by ``margin`` × its size on each side.
+
+    That is forward motion: epipolar lines fan out over the image, and repeated structure along
+    them (façades, paving) gives matches that fit F and are wrong, so no guided matching there.
+    """
+    _, _, Vt = np.linalg.svd(F)
+    _, _, Vt2 = np.linalg.svd(F.T)
+    for e, (w, h) in ((Vt[-1], size1), (Vt2[-1], size2)):
+        if abs(e[2]) < 1e-12:
+            continue
+        x, y = e[:2] / e[2]
+        if -margin * w <= x <= (1 + margin) * w and -margin * h <= y <= (1 + margin) * h:
+            return True
+    return False
+
+
 def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, opts: MatchOptions) -> np.ndarray:
     d1, d2 = unit_descriptors(desc1), unit_descriptors(desc2)
     use_flann = opts.matcher == "flann" or (
@@ -98,20 +220,69 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, opts: MatchOptions) 
     return match_flann(d1, d2, opts) if use_flann else match_brute(d1, d2, opts)
 
 
+def largest_scales(keypoints: np.ndarray, count: int) -> np.ndarray:
+    """Indices (ascending) of the ``count`` keypoints (COLMAP layout) of largest scale."""
+    scale = np.hypot(keypoints[:, 2], keypoints[:, 4])
+    return np.sort(np.argsort(-scale, kind="stable")[:count])
+
+
+def largest_scale_reference(kps2, d1, d2, count: int) -> tuple[BestMatches, np.ndarray]:
+    """Every feature of image 1 against the ``count`` largest-scale ones of image 2: the best matches
+    over image 2's features in the returned order (those first), only their columns filled."""
+    sub2 = largest_scales(kps2, count)
+    order = np.r_[sub2, np.setdiff1d(np.arange(len(d2)), sub2)]
+    best = BestMatches(len(d1), len(d2))
+    best.add_products(d1, d2[sub2])
+    return best, order
+
+
+def coarse_to_fine_matches(kps1, kps2, desc1, desc2, sizes, opts: MatchOptions) -> np.ndarray:
+    """Matches along the epipolar lines of a fundamental matrix found in a first pass, else all against all.
+
+    The first pass compares every feature of image 1 with the ``coarse_features`` largest-scale ones of
+    image 2. Its matches give F (USAC); its best and second-best similarities also stand in the ratio
+    test of the guided pass. Without a trustworthy F (too few inliers, or an epipole within the image:
+    forward motion, where repeated structure along the lines would be matched) the comparison goes on
+    with the other features of image 2, all against all."""
+    d1, d2 = unit_descriptors(desc1), unit_descriptors(desc2)
+    best, order = largest_scale_reference(kps2, d1, d2, opts.coarse_features)
+    coarse = best.matches(opts)
+    if len(coarse) >= opts.coarse_min_inliers:
+        p1, p2 = kps1[:, :2].astype(np.float64), kps2[:, :2].astype(np.float64)
+        F, mask = cv2.findFundamentalMat(p1[coarse[:, 0]], p2[order[coarse[:, 1]]], cv2.USAC_MAGSAC,
+                                         opts.guided_max_error, 0.9999, 10000)
+        if (F is not None and F.shape == (3, 3) and mask.sum() >= opts.coarse_min_inliers
+                and not epipole_inside(F, *sizes, opts.guided_epipole_margin)):
+            return guided_matches(p1, p2, d1, d2, F, opts.guided_max_error, opts, best, order)
+    done = min(opts.coarse_features, len(d2))
+    best.add_products(d1, d2[order[done:]], done)
+    found = best.matches(opts)
+    found[:, 1] = order[found[:, 1]]
+    return found
+
+
 @dataclass
 class MatchTask:
     database: str
     image_id1: int
     image_id2: int
     options: MatchOptions
+    sizes: tuple[tuple[int, int], tuple[int, int]]  # (width, height) of both images
 
 
 def match_pair(task: MatchTask) -> np.ndarray:
-    return match_descriptors(
-        read_cached(task.database, "descriptors", task.image_id1),
-        read_cached(task.database, "descriptors", task.image_id2),
-        task.options,
-    )
+    """All-against-all matches (brute force or FLANN), or coarse to fine when both images have more than
+    twice ``coarse_features`` and the brute force would be used."""
+    opts = task.options
+    desc1 = read_cached(task.database, "descriptors", task.image_id1)
+    desc2 = read_cached(task.database, "descriptors", task.image_id2)
+    smaller = min(len(desc1), len(desc2))
+    brute = opts.matcher == "brute" or (opts.matcher == "auto" and smaller <= opts.flann_min_features)
+    if brute and opts.coarse_features and smaller > 2 * opts.coarse_features:
+        kps1 = read_cached(task.database, "keypoints", task.image_id1)
+        kps2 = read_cached(task.database, "keypoints", task.image_id2)
+        return coarse_to_fine_matches(kps1, kps2, desc1, desc2, task.sizes, opts)
+    return match_descriptors(desc1, desc2, opts)
 
 
 def clear(ws: Workspace) -> None:
@@ -125,10 +296,13 @@ def run(ctx) -> dict:
     clear_read_cache()  # in-process runs: features may have changed since the last run (pools are per run)
     pairs = ws.read_pairs()
     with ws.database() as db:
-        ids = {im.name: im.image_id for im in db.images()}
+        images = db.images()
+        ids = {im.name: im.image_id for im in images}
+        cameras = db.cameras()
+        size = {im.image_id: (cameras[im.camera_id].width, cameras[im.camera_id].height) for im in images}
         done = db.matched_pair_ids()
         todo = [
-            MatchTask(str(ws.database_path), ids[a], ids[b], opts)
+            MatchTask(str(ws.database_path), ids[a], ids[b], opts, (size[ids[a]], size[ids[b]]))
             for a, b in pairs
             if pair_id(ids[a], ids[b]) not in done
         ]

@@ -5,6 +5,9 @@ focal length. Configuration, as COLMAP's ``TwoViewGeometry``: CALIBRATED when E 
 matches as F, else UNCALIBRATED; PLANAR / PANORAMIC (calibrated) or PLANAR_OR_PANORAMIC (uncalibrated)
 when H explains most of them; DEGENERATE when too few inliers. Only the inliers of the chosen model are
 stored, with F, E, H and the relative pose ``cam2_from_cam1`` (unit translation) where E was found.
+E starts from ``K2ᵀ F K1`` on F's inliers unless H holds most of them (then USAC's five-point solver),
+and is refined on the inliers. A pair with few inliers is matched again along its epipolar lines, the
+ratio test also against the largest-scale features of image 2 (``match.guided_matches``).
 
 A camera whose focal length is only the 1.2 × size guess is self-calibrated first: the focal that makes
 ``E = Kᵀ F K`` closest to an essential matrix (two equal singular values) over the non-planar pairs.
@@ -19,9 +22,9 @@ import numpy as np
 
 from recon.camera import calibration_matrix, with_focal
 from recon.config import GeometryOptions, MatchOptions
-from recon.features.match import BestMatches, unit_descriptors
+from recon.features.match import epipole_inside, guided_matches, largest_scale_reference, unit_descriptors
 from recon.geometry import rotmat_to_quat
-from recon.geometry.two_view import essential_from_pose, refine_relative_pose, sampson_errors
+from recon.geometry.two_view import essential_from_pose, refine_relative_pose, refine_relative_poses, sampson_errors
 from recon.io.database import Database, TwoViewGeometry, clear_read_cache, pair_id, pair_ids, read_cached
 from recon.workspace import Workspace
 
@@ -56,22 +59,29 @@ def estimate_homography(p1, p2, opts: GeometryOptions):
     return H, mask.ravel().astype(bool)
 
 
-def estimate_essential(n1, n2, focal: float, opts: GeometryOptions):
+def estimate_essential(n1, n2, focal: float, opts: GeometryOptions, start=None):
     """E, inlier mask, and cam2_from_cam1 (R, unit t) from normalised image coordinates.
 
-    USAC gives a first E and inliers; the pose is then refined on all inliers (robust Sampson error)
-    and the inliers re-selected with the refined E.
+    A first E and inliers, from USAC or ``start`` (an essential matrix and the matches to refine it
+    on: those of a fundamental matrix, without a dominant plane); the pose is then refined on those
+    inliers (robust Sampson error) and the inliers re-selected with the refined E.
     """
     if len(n1) < 5:
         return None, np.zeros(len(n1), bool), None, None
     threshold = opts.max_error / focal
-    E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), _usac(opts.method), opts.confidence, threshold,
-                                   maxIters=opts.max_iters)
-    if E is None or E.shape != (3, 3):
-        return None, np.zeros(len(n1), bool), None, None
-    mask = mask.ravel().astype(bool)
-    _, R, t, _ = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask.astype(np.uint8).copy())
-    R, t = refine_relative_pose(n1[mask], n2[mask], R, t.ravel(), scale=1.0 / focal)
+    if start is not None:
+        E, mask = start
+    else:
+        E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), _usac(opts.method), opts.confidence, threshold,
+                                       maxIters=opts.max_iters)
+        if E is None or E.shape != (3, 3):
+            return None, np.zeros(len(n1), bool), None, None
+        mask = mask.ravel().astype(bool)
+    inliers = np.flatnonzero(mask)
+    # the pose from an even sample of the inliers: 100 for the cheirality vote, 500 to refine it on
+    vote, fit = (inliers[:: max(1, len(inliers) // k)] for k in (100, 500))
+    _, R, t, _ = cv2.recoverPose(E, n1[vote], n2[vote], np.eye(3))
+    R, t = refine_relative_pose(n1[fit], n2[fit], R, t.ravel(), scale=1.0 / focal)
     E = essential_from_pose(R, t)
     mask = np.abs(sampson_errors(E, n1, n2)) < threshold
     return E, mask, R, t
@@ -105,7 +115,11 @@ def verify_matches(p1, p2, matches, K1, K2, opts: GeometryOptions, fh=None) -> T
     if K1 is not None and K2 is not None:
         n1, n2 = normalise(x1, K1), normalise(x2, K2)
         focal = (K1[0, 0] + K1[1, 1] + K2[0, 0] + K2[1, 1]) / 4
-        E, e_mask, R, t = estimate_essential(n1, n2, focal, opts)
+        # F determines E unless a plane holds most matches (then the five-point solver is needed)
+        start = None
+        if F is not None and n_f >= max(opts.min_num_inliers, 8) and n_h < opts.max_h_inlier_ratio * n_f:
+            start = K2.T @ F @ K1, f_mask
+        E, e_mask, R, t = estimate_essential(n1, n2, focal, opts, start)
         n_e = int(e_mask.sum())
     min_inliers = max(opts.min_num_inliers, opts.min_inlier_ratio * n)
     if E is not None and n_e >= min_inliers and n_e >= opts.min_e_f_inlier_ratio * n_f:
@@ -145,13 +159,12 @@ def self_calibrate_focal(fundamentals: list[np.ndarray], width: int, height: int
     cx, cy = width / 2.0, height / 2.0
     w = np.asarray(weights, float)
 
+    stack = np.asarray(fundamentals, float)
+
     def cost(f: float) -> float:
         K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-        c = []
-        for F in fundamentals:
-            s = np.linalg.svd(K.T @ F @ K, compute_uv=False)
-            c.append((s[0] - s[1]) / max(s[0] + s[1], 1e-300))
-        c = np.asarray(c)
+        s = np.linalg.svd(K.T @ stack @ K, compute_uv=False)
+        c = (s[:, 0] - s[:, 1]) / np.maximum(s[:, 0] + s[:, 1], 1e-300)
         order = np.argsort(c)
         cum = np.cumsum(w[order])
         return float(c[order][np.searchsorted(cum, cum[-1] / 2)])
@@ -181,29 +194,21 @@ class FocalCurveTask:
 
 def focal_cost_curve(task: FocalCurveTask) -> np.ndarray:
     """A pair's Cauchy-robust Sampson cost (1 px scale) at each trial focal, its relative pose refined at
-    each: RANSAC at the middle focal, then warm-started from the neighbouring focal outwards (the pose
-    moves little from one focal to the next). Zeros when no essential matrix is found."""
-    costs = np.zeros(len(task.focals))
-    middle = len(task.focals) // 2
-    start = None
-    for order in (range(middle, len(task.focals)), range(middle - 1, -1, -1)):
-        pose = start
-        for k in order:
-            f = task.focals[k]
-            K = np.array([[f, 0, task.cx], [0, f, task.cy], [0, 0, 1.0]])
-            n1, n2 = normalise(task.x1, K), normalise(task.x2, K)
-            if pose is None:
-                E, _ = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.RANSAC, 0.999, task.max_error / f)
-                if E is None or E.shape != (3, 3):
-                    return np.zeros(len(task.focals))
-                _, R, t, _ = cv2.recoverPose(E, n1, n2, np.eye(3))
-                pose = (R, t.ravel())
-            pose = refine_relative_pose(n1, n2, *pose, scale=1.0 / f)
-            if start is None:
-                start = pose
-            r = sampson_errors(essential_from_pose(*pose), n1, n2) * f
-            costs[k] = float(np.log1p(r**2).sum())
-    return costs
+    each (all at once, from the pose RANSAC finds at the middle focal). Zeros when no essential matrix
+    is found."""
+    focals = np.asarray(task.focals, float)
+    centre = np.array([task.cx, task.cy])
+    n1 = (task.x1 - centre) / focals[:, None, None]  # (k, n, 2)
+    n2 = (task.x2 - centre) / focals[:, None, None]
+    middle = len(focals) // 2
+    f = focals[middle]
+    E, _ = cv2.findEssentialMat(n1[middle], n2[middle], np.eye(3), cv2.RANSAC, 0.999, task.max_error / f)
+    if E is None or E.shape != (3, 3):
+        return np.zeros(len(focals))
+    _, R, t, _ = cv2.recoverPose(E, n1[middle], n2[middle], np.eye(3))
+    Rs, ts = refine_relative_poses(n1, n2, R, t.ravel(), 1.0 / focals)
+    r = np.array([sampson_errors(essential_from_pose(Rk, tk), a, b) for Rk, tk, a, b in zip(Rs, ts, n1, n2)])
+    return np.log1p((r * focals[:, None]) ** 2).sum(axis=1)
 
 
 def refine_focal(executor, points: list[tuple[np.ndarray, np.ndarray]], weights: list[float], focal: float,
@@ -249,55 +254,6 @@ def _points(database: str, image_id: int) -> np.ndarray:
     return read_cached(database, "keypoints", image_id)[:, :2].astype(np.float64)
 
 
-def guided_matches(p1, p2, desc1, desc2, F, max_error: float, opts: MatchOptions) -> np.ndarray:
-    """Mutual ratio-test matches among the descriptor pairs within ``max_error`` px (Sampson) of F.
-
-    In float32, on coordinates divided by the largest one (F rescaled to match, unit norm), in blocks of
-    rows small enough for the caches: the Sampson test costs about as much as the descriptor product."""
-    d1, d2 = unit_descriptors(desc1), unit_descriptors(desc2)
-    s = max(float(np.abs(p1).max()), float(np.abs(p2).max()), 1.0)
-    S = np.diag([s, s, 1.0])  # x = S u
-    Fu = S @ F @ S
-    Fu /= np.linalg.norm(Fu)
-    u1 = np.c_[p1 / s, np.ones(len(p1))]
-    u2 = np.c_[p2 / s, np.ones(len(p2))]
-    lines2 = (u1 @ Fu.T).astype(np.float32)  # epipolar lines in image 2
-    lines1 = (u2 @ Fu).astype(np.float32)
-    e2 = np.float32((max_error / s) ** 2)
-    # Sampson: (u2ᵀ F u1)² < e² (|l2[:2]|² + |l1[:2]|²)
-    row_bound = e2 * (lines2[:, 0] ** 2 + lines2[:, 1] ** 2)
-    col_bound = e2 * (lines1[:, 0] ** 2 + lines1[:, 1] ** 2)
-    u2t, d2t = np.ascontiguousarray(u2.T, np.float32), np.ascontiguousarray(d2.T)
-    best = BestMatches(len(d1), len(d2))
-    for start in range(0, len(d1), 256):
-        rows = slice(start, start + 256)
-        num = lines2[rows] @ u2t
-        np.square(num, out=num)
-        num -= col_bound
-        similarity = d1[rows] @ d2t
-        similarity[num >= row_bound[rows, None]] = -1.0
-        best.add(start, similarity)
-    out = best.matches(opts)
-    return out[best.best_s[out[:, 0]] > -1]  # rows with no candidate near their epipolar line
-
-
-def epipole_inside(F: np.ndarray, size1, size2, margin: float) -> bool:
-    """Whether an epipole of F lies within its image grown by ``margin`` × its size on each side.
-
-    That is forward motion: epipolar lines fan out over the image, and repeated structure along
-    them (façades, paving) gives matches that fit F and are wrong, so no guided matching there.
-    """
-    _, _, Vt = np.linalg.svd(F)
-    _, _, Vt2 = np.linalg.svd(F.T)
-    for e, (w, h) in ((Vt[-1], size1), (Vt2[-1], size2)):
-        if abs(e[2]) < 1e-12:
-            continue
-        x, y = e[:2] / e[2]
-        if -margin * w <= x <= (1 + margin) * w and -margin * h <= y <= (1 + margin) * h:
-            return True
-    return False
-
-
 def verify_pair(task: VerifyTask):
     with Database(task.database, readonly=True) as db:
         matches = db.read_matches(task.image_id1, task.image_id2)
@@ -314,9 +270,11 @@ def verify_pair(task: VerifyTask):
     if (task.options.guided_matching and task.match_options is not None and geom.F is not None
             and geom.config in (CALIBRATED, UNCALIBRATED) and len(geom.inliers) < task.options.guided_below
             and not (task.sizes and epipole_inside(geom.F, *task.sizes, task.options.guided_epipole_margin))):
-        desc1 = read_cached(task.database, "descriptors", task.image_id1)
-        desc2 = read_cached(task.database, "descriptors", task.image_id2)
-        guided = guided_matches(p1, p2, desc1, desc2, geom.F, task.options.max_error, task.match_options)
+        d1 = unit_descriptors(read_cached(task.database, "descriptors", task.image_id1))
+        d2 = unit_descriptors(read_cached(task.database, "descriptors", task.image_id2))
+        kps2 = read_cached(task.database, "keypoints", task.image_id2)
+        reference = largest_scale_reference(kps2, d1, d2, task.match_options.coarse_features or len(d2))
+        guided = guided_matches(p1, p2, d1, d2, geom.F, task.options.max_error, task.match_options, *reference)
         if len(guided) > len(geom.inliers):
             regeom = verify_matches(p1, p2, guided, task.K1, task.K2, task.options)
             if regeom.config in (CALIBRATED, UNCALIBRATED) and len(regeom.inliers) > len(geom.inliers):
@@ -426,17 +384,9 @@ def run(ctx) -> dict:
 
 def match_graph_statistics(geoms: dict, image_ids: list[int], opts: GeometryOptions) -> dict:
     """Pairs tried and verified, inliers per verified pair (median, p10), configurations, components."""
-    from scipy.sparse import coo_matrix  # here, not at import: workers import this module (0.3 s)
-    from scipy.sparse.csgraph import connected_components
-
     verified = {k: g for k, g in geoms.items() if g.config != DEGENERATE and len(g.inliers) >= opts.min_num_inliers}
     inliers = np.array([len(g.inliers) for g in verified.values()])
-    index = {iid: i for i, iid in enumerate(image_ids)}
-    rows = [index[a] for a, _ in verified]
-    cols = [index[b] for _, b in verified]
-    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(image_ids), len(image_ids)))
-    n_comp, labels = connected_components(graph, directed=False)
-    sizes = sorted(np.bincount(labels).tolist(), reverse=True)
+    sizes = sorted(connected_component_sizes(image_ids, list(verified)), reverse=True)
     configs: dict[str, int] = {}
     for g in geoms.values():
         name = CONFIG_NAMES.get(g.config, str(g.config))
@@ -446,7 +396,26 @@ def match_graph_statistics(geoms: dict, image_ids: list[int], opts: GeometryOpti
         "pairs_verified": len(verified),
         "inliers_median": float(np.median(inliers)) if len(inliers) else 0.0,
         "inliers_p10": float(np.percentile(inliers, 10)) if len(inliers) else 0.0,
-        "connected_components": int(n_comp),
+        "connected_components": len(sizes),
         "component_sizes": sizes,
         "configurations": configs,
     }
+
+
+def connected_component_sizes(nodes: list, edges: list[tuple]) -> list[int]:
+    """Sizes of the connected components of an undirected graph (union–find)."""
+    parent = {n: n for n in nodes}
+
+    def root(n):
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    for a, b in edges:
+        parent[root(a)] = root(b)
+    sizes: dict = {}
+    for n in nodes:
+        r = root(n)
+        sizes[r] = sizes.get(r, 0) + 1
+    return list(sizes.values())

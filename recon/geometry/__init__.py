@@ -7,16 +7,30 @@ pixels as K (R X + t). Quaternions are (w, x, y, z), as in COLMAP files.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def quat_to_rotmat(qvec) -> np.ndarray:
-    w, x, y, z = np.asarray(qvec, float)
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
+    """Rotation matrix of a quaternion (w, x, y, z), normalised first."""
+    w, x, y, z = np.asarray(qvec, float) / np.linalg.norm(qvec)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
 
 
 def rotmat_to_quat(R) -> np.ndarray:
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, float)).as_quat()
+    """Unit quaternion (w, x, y, z), w >= 0, of the rotation nearest to ``R``: the eigenvector of the
+    largest eigenvalue of Bar-Itzhack's symmetric 4×4 matrix (exact for a rotation, robust to noise)."""
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(R, float)
+    M = np.array([
+        [a - e - i, d + b, g + c, h - f],
+        [d + b, e - a - i, h + f, c - g],
+        [g + c, h + f, i - a - e, d - b],
+        [h - f, c - g, d - b, a + e + i],
+    ]) / 3.0
+    _, vectors = np.linalg.eigh(M)
+    x, y, z, w = vectors[:, -1]
     q = np.array([w, x, y, z])
     return q if q[0] >= 0 else -q
 

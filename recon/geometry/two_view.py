@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from recon.geometry import skew
 
@@ -15,55 +14,105 @@ def essential_from_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def sampson_errors(E: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
     """Signed Sampson distances of the correspondences to the epipolar geometry E (normalised units)."""
-    return _sampson(E[None], _homogeneous(n1), _homogeneous(n2))[0]
+    return _sampson_stack(E[None, None], _homogeneous(n1)[None, None], _homogeneous(n2)[None, None])[0, 0]
 
 
 def _homogeneous(n: np.ndarray) -> np.ndarray:
-    return np.concatenate([n, np.ones((len(n), 1))], axis=1)
-
-
-def _sampson(E: np.ndarray, h1: np.ndarray, h2: np.ndarray) -> np.ndarray:
-    """Sampson distances (k, n) for a stack of k essential matrices and homogeneous points (n, 3)."""
-    Ex1 = h1 @ E.transpose(0, 2, 1)  # (k, n, 3): E x1
-    Etx2 = h2 @ E  # x2ᵀ E
-    num = np.sum(Ex1 * h2, axis=-1)
-    den = np.sqrt(Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2)
-    return num / np.maximum(den, 1e-15)
+    return np.concatenate([n, np.ones(n.shape[:-1] + (1,))], axis=-1)
 
 
 def refine_relative_pose(n1, n2, R, t, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Minimise a Cauchy-robust Sampson error over the 5-dof relative pose.
+    """Minimise a Cauchy-robust Sampson error, ``Σ log(1 + (e / scale)²)``, over the 5-dof relative pose.
 
-    ``scale`` is the inlier noise level in normalised units (pixels / focal). Returns (R, unit t). The
-    Jacobian is by forward differences, all five in one batched evaluation.
+    ``scale`` is the inlier noise level in normalised units (pixels / focal). Returns (R, unit t)."""
+    Rs, ts = refine_relative_poses(np.asarray(n1)[None], np.asarray(n2)[None], R, t, np.array([scale]))
+    return Rs[0], ts[0]
+
+
+def refine_relative_poses(n1, n2, R, t, scales, max_iterations: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """``refine_relative_pose`` for k problems at once, all started from (R, t): points (k, n, 2) each,
+    noise levels (k,). Returns rotations (k, 3, 3) and unit translations (k, 3).
+
+    Levenberg–Marquardt with the robust cost's Gauss–Newton Hessian (Triggs' correction: weight
+    ρ' + 2 s ρ'' per residual, kept positive; gradient weight ρ'), damping per problem; the Jacobian by
+    forward differences. The rotation is a rotation vector; the translation a rotation of the initial
+    direction by two tangent parameters (no gauge freedom).
     """
     t = np.asarray(t, float).ravel()
     t = t / np.linalg.norm(t)
-    r0 = Rotation.from_matrix(R).as_rotvec()
-    # translation as a rotation of the initial direction: two tangent parameters, no gauge freedom
     a = np.array([1.0, 0, 0]) if abs(t[0]) < 0.9 else np.array([0, 1.0, 0])
     b1 = np.cross(t, a)
     b1 /= np.linalg.norm(b1)
     b2 = np.cross(t, b1)
-    h1, h2 = _homogeneous(n1), _homogeneous(n2)
+    h1, h2 = _homogeneous(n1)[:, None], _homogeneous(n2)[:, None]  # (k, 1, n, 3)
+    inv_scale = 1.0 / np.asarray(scales, float)[:, None, None]
+    k = len(n1)
 
-    def pose(p):
-        d = t + p[3] * b1 + p[4] * b2
-        return cv2.Rodrigues(p[:3])[0], d / np.linalg.norm(d)
+    def poses(P):  # (..., 5) -> rotations (..., 3, 3), unit translations (..., 3)
+        d = t + P[..., 3:4] * b1 + P[..., 4:5] * b2
+        return rodrigues(P[..., :3]), d / np.linalg.norm(d, axis=-1, keepdims=True)
 
-    def essentials(params):
-        return np.stack([essential_from_pose(*pose(p)) for p in params])
+    def residuals(P):  # (k, m, 5) -> (k, m, n)
+        R_, d = poses(P)
+        return _sampson_stack(skew_stack(d) @ R_, h1, h2) * inv_scale
 
-    def residuals(p):
-        return _sampson(essentials(p[None]), h1, h2)[0] / scale
+    P = np.zeros((k, 5))
+    P[:, :3] = cv2.Rodrigues(np.asarray(R, float))[0].ravel()
+    r = residuals(P[:, None])[:, 0]
+    current = np.log1p(r * r).sum(axis=1)
+    damping = np.full(k, 1e-3)
+    active = np.ones(k, bool)
+    eye = np.eye(5)
+    for _ in range(max_iterations):
+        steps = 1.5e-8 * np.maximum(1.0, np.abs(P))  # (k, 5)
+        J = (residuals(P[:, None] + steps[:, None] * eye) - r[:, None]) / steps[:, :, None]  # (k, 5, n)
+        s = r * r
+        A = np.einsum("kin,kjn->kij", J * np.maximum((1 - s) / (1 + s) ** 2, 1e-3)[:, None], J)
+        g = np.einsum("kin,kn->ki", J, r / (1 + s))
+        diag = np.einsum("kii->ki", A) + 1e-12
+        step = np.linalg.solve(A + damping[:, None, None] * diag[:, :, None] * eye, -g[..., None])[..., 0]
+        r_new = residuals((P + step)[:, None])[:, 0]
+        new = np.log1p(r_new * r_new).sum(axis=1)
+        better = active & (new < current)
+        converged = better & ((current - new < 1e-8 * current) | (np.abs(step).max(axis=1) < 1e-12))
+        P[better], r[better] = P[better] + step[better], r_new[better]
+        current = np.where(better, new, current)
+        damping = np.where(better, np.maximum(damping / 10, 1e-9), damping * 10)
+        active &= ~converged & (damping < 1e8)  # no step decreases the cost: a minimum
+        if not active.any():
+            break
+    return poses(P)
 
-    def jacobian(p):
-        steps = 1.5e-8 * np.maximum(1.0, np.abs(p))
-        r = _sampson(essentials(np.vstack([p, p + np.diag(steps)])), h1, h2) / scale
-        return ((r[1:] - r[0]) / steps[:, None]).T
 
-    x0 = np.r_[r0, 0.0, 0.0]
-    from scipy.optimize import least_squares  # here: importing scipy.optimize takes 0.4 s, in every worker
+def rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) (radians)."""
+    theta2 = np.sum(w * w, axis=-1)[..., None, None]
+    theta = np.sqrt(theta2)
+    small = theta2 < 1e-12
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1 - theta2 / 6, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24, (1 - np.cos(safe)) / safe**2)
+    W = skew_stack(w)
+    return np.eye(3) + a * W + b * (W @ W)
 
-    result = least_squares(residuals, x0, jac=jacobian, loss="cauchy", f_scale=1.0, method="trf", max_nfev=50)
-    return pose(result.x)
+
+def skew_stack(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def _sampson_stack(E: np.ndarray, h1: np.ndarray, h2: np.ndarray) -> np.ndarray:
+    """Sampson distances (k, m, n) of essential matrices (k, m, 3, 3) for points (k, 1, n, 3) (the last
+    coordinate 1), written out: numpy's batched product of 3 × 3 matrices is slow."""
+    e = [[E[..., i, j][..., None] for j in range(3)] for i in range(3)]  # each (k, m, 1)
+    u1, v1, u2, v2 = h1[..., 0], h1[..., 1], h2[..., 0], h2[..., 1]  # each (k, 1, n)
+    a = e[0][0] * u1 + e[0][1] * v1 + e[0][2]  # E x1
+    b = e[1][0] * u1 + e[1][1] * v1 + e[1][2]
+    c = e[2][0] * u1 + e[2][1] * v1 + e[2][2]
+    d = e[0][0] * u2 + e[1][0] * v2 + e[2][0]  # Eᵀ x2
+    f = e[0][1] * u2 + e[1][1] * v2 + e[2][1]
+    num = a * u2 + b * v2 + c
+    return num / np.maximum(np.sqrt(a * a + b * b + d * d + f * f), 1e-15)

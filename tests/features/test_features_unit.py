@@ -9,12 +9,16 @@ from recon import ReconError
 from recon.config import FeatureOptions, GeometryOptions, MatchOptions
 from recon.features import pairs as pairs_mod
 from recon.features.extract import quantise_descriptors, sift_features
-from recon.features.match import match_descriptors
-from recon.features.verify import (
-    epipole_inside,
-    CALIBRATED, PANORAMIC, PLANAR, UNCALIBRATED, self_calibrate_focal, verify_matches,
+from recon.features.match import (
+    BestMatches, coarse_to_fine_matches, epipole_inside, guided_matches, match_brute, match_descriptors,
+    unit_descriptors,
 )
-from recon.geometry import quat_to_rotmat, rotation_angle_deg, skew
+from recon.features.verify import (
+    CALIBRATED, PANORAMIC, PLANAR, UNCALIBRATED, connected_component_sizes, self_calibrate_focal,
+    verify_matches,
+)
+from recon.geometry import quat_to_rotmat, rotation_angle_deg, rotmat_to_quat, skew
+from recon.geometry.two_view import refine_relative_pose, refine_relative_poses
 from scipy.spatial.transform import Rotation
 
 
@@ -233,3 +237,111 @@ def test_epipole_inside_the_image_means_forward_motion():
     sideways = F(Rotation.from_euler("y", 10, degrees=True).as_matrix(), np.array([1.0, 0.05, 0.1]))
     assert epipole_inside(forward, size, size, 0.5)
     assert not epipole_inside(sideways, size, size, 0.5)
+
+
+def test_quaternions_agree_with_scipy():
+    for seed in range(200):
+        r = Rotation.random(random_state=seed)
+        x, y, z, w = r.as_quat()
+        q = np.array([w, x, y, z]) * (1 if w >= 0 else -1)
+        assert np.allclose(quat_to_rotmat(q), r.as_matrix(), atol=1e-12)
+        assert np.allclose(rotmat_to_quat(r.as_matrix()), q, atol=1e-9)
+    for R in (np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1])):  # half turns: w = 0
+        assert np.allclose(quat_to_rotmat(rotmat_to_quat(R)), R)
+
+
+def test_relative_pose_refinement_recovers_the_pose_and_batches_agree():
+    x1, x2, _, K, R, t = synthetic_pair("general")
+    n1 = (x1 - K[:2, 2]) / K[0, 0]
+    n2 = (x2 - K[:2, 2]) / K[0, 0]
+    start = Rotation.from_rotvec([0.02, -0.03, 0.01]).as_matrix() @ R
+    R1, t1 = refine_relative_pose(n1, n2, start, t + np.array([0, 0.1, -0.1]), scale=1.0 / K[0, 0])
+    assert rotation_angle_deg(R1.T @ R) < 0.25  # with 20 % outliers; see the test above for the bound
+    assert np.degrees(np.arccos(t1 @ t / np.linalg.norm(t))) < 1.0
+    # k problems at once: each as if alone
+    Rs, ts = refine_relative_poses(np.stack([n1, n1 * 1.05]), np.stack([n2, n2 * 1.05]), start,
+                                   t + np.array([0, 0.1, -0.1]), np.array([1.0, 1.05]) / K[0, 0])
+    R2, t2 = refine_relative_pose(n1 * 1.05, n2 * 1.05, start, t + np.array([0, 0.1, -0.1]), 1.05 / K[0, 0])
+    assert np.allclose(Rs[0], R1, atol=1e-7) and np.allclose(ts[1], t2, atol=1e-7)
+
+
+def _epipolar_scene(n, t, seed=0, shared=0.7, noise=0.3):
+    """Two 640 × 480 views of n random points (pixels), F, and descriptors: ``shared`` of the points
+    have one in each view (with noise), the others unrelated ones; image 2's features shuffled."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    R = Rotation.from_euler("xyz", [1, -4, 2], degrees=True).as_matrix()
+    X = np.c_[rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(5, 12, n)]
+    x1 = X @ K.T
+    x2 = (X @ R.T + t) @ K.T
+    x1, x2 = x1[:, :2] / x1[:, 2:], x2[:, :2] / x2[:, 2:]
+    x1 += rng.normal(0, noise, x1.shape)
+    x2 += rng.normal(0, noise, x2.shape)
+    d1 = rng.random((n, 128)).astype(np.float32) ** 4  # sparse-ish, like SIFT
+    d2 = np.abs(d1 + rng.normal(0, 0.02, d1.shape).astype(np.float32))
+    unrelated = rng.random(n) > shared
+    d2[unrelated] = rng.random((int(unrelated.sum()), 128)).astype(np.float32) ** 4
+    q = lambda d: np.minimum(255, np.round(512 * d / np.linalg.norm(d, axis=1, keepdims=True))).astype(np.uint8)
+    perm = rng.permutation(n)  # feature perm[k] of image 2 is point k
+    inverse = np.argsort(perm)
+    F = np.linalg.inv(K).T @ skew(t) @ R @ np.linalg.inv(K)
+    return x1, x2[inverse], q(d1), q(d2)[inverse], F, perm, ~unrelated
+
+
+def _dense_guided(p1, p2, d1, d2, F, max_error, opts):
+    """The definition guided_matches implements: every pair compared, those off the lines dropped."""
+    h1, h2 = np.c_[p1, np.ones(len(p1))], np.c_[p2, np.ones(len(p2))]
+    l2, l1 = h1 @ F.T, h2 @ F
+    sampson2 = (l2 @ h2.T) ** 2 / (l2[:, :1] ** 2 + l2[:, 1:2] ** 2 + (l1[:, 0] ** 2 + l1[:, 1] ** 2)[None])
+    s = d1 @ d2.T
+    s[sampson2 >= max_error**2] = -1
+    best = BestMatches(len(d1), len(d2))
+    best.add(slice(None), s)
+    out = best.matches(opts)
+    return out[best.best_s[out[:, 0]] > -1]
+
+
+@pytest.mark.parametrize("motion", ["sideways", "parallel lines", "forward"])
+def test_guided_matching_equals_comparing_every_pair_near_the_lines(motion):
+    t = {"sideways": [-1.0, 0.2, 0.3], "parallel lines": [-1.0, 0, 0], "forward": [0.1, 0.05, 1.0]}[motion]
+    x1, x2, q1, q2, F, *_ = _epipolar_scene(1500, np.array(t))
+    d1, d2 = unit_descriptors(q1), unit_descriptors(q2)
+    fast = {tuple(m) for m in guided_matches(x1, x2, d1, d2, F, 4.0, MatchOptions())}
+    dense = {tuple(m) for m in _dense_guided(x1, x2, d1, d2, F, 4.0, MatchOptions())}
+    assert len(dense) > 500 and len(fast ^ dense) <= 0.002 * len(dense)
+
+
+def test_coarse_to_fine_matching_finds_the_matches_and_falls_back_to_all_against_all():
+    x1, x2, q1, q2, F, perm, shared = _epipolar_scene(3000, np.array([-1.0, 0.2, 0.3]), shared=0.6)
+    kps1 = np.c_[x1, np.ones((len(x1), 1)), np.zeros((len(x1), 2)), np.ones((len(x1), 1))].astype(np.float32)
+    kps1[:, 2] = kps1[:, 5] = np.random.default_rng(1).uniform(1, 10, len(x1))  # scales
+    kps2 = kps1.copy()
+    kps2[:, :2] = x2
+    kps2[perm] = kps2.copy()[np.arange(len(x1))]  # image 2's feature perm[k] keeps point k's scale
+    kps2[:, :2] = x2
+    opts = MatchOptions()
+    found = coarse_to_fine_matches(kps1, kps2, q1, q2, ((640, 480), (640, 480)), opts)
+    right = perm[found[:, 0]] == found[:, 1]
+    assert right.sum() >= 0.95 * shared.sum() and (~right).sum() <= 0.01 * len(found)
+    # unrelated positions: no F, so every feature is compared with every other, as the brute force does
+    shuffled = kps2.copy()
+    shuffled[:, :2] = np.random.default_rng(2).uniform([0, 0], [640, 480], (len(x2), 2))
+    fallback = coarse_to_fine_matches(kps1, shuffled, q1, q2, ((640, 480), (640, 480)), opts)
+    brute = match_brute(unit_descriptors(q1), unit_descriptors(q2), opts)
+    assert {tuple(m) for m in fallback} == {tuple(m) for m in brute}
+
+
+def test_best_matches_merge_column_blocks():
+    rng = np.random.default_rng(3)
+    s = rng.random((50, 80)).astype(np.float32)
+    whole, parts = BestMatches(50, 80), BestMatches(50, 80)
+    whole.add(slice(None), s.copy())
+    parts.add(slice(None), s[:, 50:].copy(), 50)
+    parts.add(np.arange(50), s[:, :50].copy(), 0)
+    for name in ("best_j", "best_s", "second_s", "col_best_s"):
+        assert np.array_equal(getattr(whole, name), getattr(parts, name)), name
+
+
+def test_connected_component_sizes():
+    assert sorted(connected_component_sizes([1, 2, 3, 4, 5], [(1, 2), (2, 3), (5, 4)])) == [2, 3]
+    assert connected_component_sizes([7], []) == [1]
