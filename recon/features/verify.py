@@ -6,8 +6,8 @@ matches as F, else UNCALIBRATED; PLANAR / PANORAMIC (calibrated) or PLANAR_OR_PA
 when H explains most of them; DEGENERATE when too few inliers. Only the inliers of the chosen model are
 stored, with F, E, H and the relative pose ``cam2_from_cam1`` (unit translation) where E was found.
 E starts from ``K2ᵀ F K1`` on F's inliers unless H holds most of them (then USAC's five-point solver),
-and is refined on the inliers. A pair with few inliers is matched again along its epipolar lines, the
-ratio test also against the largest-scale features of image 2 (``match.guided_matches``).
+and is refined on the inliers. A pair with few inliers is matched again along its epipolar lines
+(``match.guided_matches``).
 
 A camera whose focal length is only the 1.2 × size guess is self-calibrated first: the focal that makes
 ``E = Kᵀ F K`` closest to an essential matrix (two equal singular values) over the non-planar pairs.
@@ -22,7 +22,7 @@ import numpy as np
 
 from recon.camera import calibration_matrix, with_focal
 from recon.config import GeometryOptions, MatchOptions
-from recon.features.match import epipole_inside, guided_matches, largest_scale_reference, unit_descriptors
+from recon.features.match import epipole_inside, guided_matches, unit_descriptors
 from recon.geometry import rotmat_to_quat
 from recon.geometry.two_view import essential_from_pose, refine_relative_pose, refine_relative_poses, sampson_errors
 from recon.io.database import Database, TwoViewGeometry, clear_read_cache, pair_id, pair_ids, read_cached
@@ -270,11 +270,11 @@ def verify_pair(task: VerifyTask):
     if (task.options.guided_matching and task.match_options is not None and geom.F is not None
             and geom.config in (CALIBRATED, UNCALIBRATED) and len(geom.inliers) < task.options.guided_below
             and not (task.sizes and epipole_inside(geom.F, *task.sizes, task.options.guided_epipole_margin))):
+        # without the first pass's reference: with it the temple's weak pairs keep fewer matches (7 778
+        # verified inliers, not 9 632) and our SfM's AUC@5 there (unknown focal) falls from 96 to 58
         d1 = unit_descriptors(read_cached(task.database, "descriptors", task.image_id1))
         d2 = unit_descriptors(read_cached(task.database, "descriptors", task.image_id2))
-        kps2 = read_cached(task.database, "keypoints", task.image_id2)
-        reference = largest_scale_reference(kps2, d1, d2, task.match_options.coarse_features or len(d2))
-        guided = guided_matches(p1, p2, d1, d2, geom.F, task.options.max_error, task.match_options, *reference)
+        guided = guided_matches(p1, p2, d1, d2, geom.F, task.options.max_error, task.match_options)
         if len(guided) > len(geom.inliers):
             regeom = verify_matches(p1, p2, guided, task.K1, task.K2, task.options)
             if regeom.config in (CALIBRATED, UNCALIBRATED) and len(regeom.inliers) > len(geom.inliers):
