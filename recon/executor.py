@@ -53,6 +53,12 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)
 
 
+def _warm_up() -> None:
+    """Import what the first stages' work units need (run in each worker as it starts)."""
+    import recon.features.extract  # noqa: F401
+    import recon.ingest  # noqa: F401
+
+
 def _measured(fn: Callable, item):
     """fn(item) and the peak memory of this worker while it ran."""
     reset_peak_rss()
@@ -78,6 +84,14 @@ class LocalExecutor:
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                              initializer=_init_worker)
         return self._pool
+
+    def start(self) -> None:
+        """Start the worker processes now, so that they start up while the driver prepares the run (about
+        0.3 s of interpreter start and imports each); in-process (one worker) there is nothing to start."""
+        if self.workers > 1:
+            pool = self._get_pool()
+            for _ in range(self.workers):
+                pool.submit(_warm_up)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -168,6 +182,9 @@ class DaskExecutor:
                 new = self.client.submit(_measured, fn, nxt, pure=False)
                 futures[new.key] = nxt
                 pending.add(new)
+
+    def start(self) -> None:
+        """The cluster is up once the client is (``__init__``)."""
 
     def close(self) -> None:
         self.client.close()

@@ -132,6 +132,7 @@ def setup_logging(workspace: Workspace, quiet: bool) -> logging.Logger:
 
 def run_pipeline(ctx: Context, until: str | None = None) -> dict:
     """Run the stages in order up to and including ``until``; returns the summary."""
+    ctx.executor.start()
     stages = _stages()
     names = [s.name for s in stages]
     if until is not None and until not in names:

@@ -74,7 +74,10 @@ def refine_relative_poses(n1, n2, R, t, scales, max_iterations: int = 100) -> tu
         r_new = residuals((P + step)[:, None])[:, 0]
         new = np.log1p(r_new * r_new).sum(axis=1)
         better = active & (new < current)
-        converged = better & ((current - new < 1e-8 * current) | (np.abs(step).max(axis=1) < 1e-12))
+        # converged: a step that gains, or would gain to first order, almost nothing (at the minimum the
+        # cost's rounding rejects such steps)
+        predicted = -2 * np.einsum("ki,ki->k", g, step)
+        converged = (better & (current - new < 1e-6 * current)) | (~better & (predicted < 1e-6 * current))
         P[better], r[better] = P[better] + step[better], r_new[better]
         current = np.where(better, new, current)
         damping = np.where(better, np.maximum(damping / 10, 1e-9), damping * 10)
