@@ -99,5 +99,8 @@ def test_unreachable_scheduler_is_a_clear_error():
     from recon import ReconError
     from recon.executor import make_executor
 
-    with pytest.raises(ReconError, match="scheduler"):
+    import dask
+
+    # the client gives up after the connect timeout (30 s by default)
+    with dask.config.set({"distributed.comm.timeouts.connect": "3s"}), pytest.raises(ReconError, match="scheduler"):
         make_executor("dask", 1, "tcp://127.0.0.1:1")
