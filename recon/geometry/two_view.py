@@ -54,7 +54,7 @@ def refine_relative_poses(n1, n2, R, t, scales, max_iterations: int = 100) -> tu
 
     def residuals(P):  # (k, m, 5) -> (k, m, n)
         R_, d = poses(P)
-        return _sampson_stack(skew_stack(d) @ R_, h1, h2) * inv_scale
+        return _sampson_stack(skew(d) @ R_, h1, h2) * inv_scale
 
     P = np.zeros((k, 5))
     P[:, :3] = cv2.Rodrigues(np.asarray(R, float))[0].ravel()
@@ -95,16 +95,8 @@ def rodrigues(w: np.ndarray) -> np.ndarray:
     safe = np.where(small, 1.0, theta)
     a = np.where(small, 1 - theta2 / 6, np.sin(safe) / safe)
     b = np.where(small, 0.5 - theta2 / 24, (1 - np.cos(safe)) / safe**2)
-    W = skew_stack(w)
+    W = skew(w)
     return np.eye(3) + a * W + b * (W @ W)
-
-
-def skew_stack(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return out
 
 
 def _sampson_stack(E: np.ndarray, h1: np.ndarray, h2: np.ndarray) -> np.ndarray:
