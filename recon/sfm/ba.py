@@ -19,6 +19,7 @@ from scipy.sparse.linalg import LinearOperator, cg
 from scipy.spatial.transform import Rotation
 
 from recon.camera.projection import project
+from recon.geometry import skew
 
 
 @dataclass
@@ -68,14 +69,6 @@ def _residuals(p: BAProblem):
 def total_cost(p: BAProblem, options: BAOptions | None = None) -> float:
     s2 = (options or BAOptions()).loss_scale ** 2
     return _cost((_residuals(p) ** 2).sum(1), s2)
-
-
-def _skew_batch(v: np.ndarray) -> np.ndarray:
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
-    return out
 
 
 def _sum_blocks(index: np.ndarray, blocks: np.ndarray, n: int) -> np.ndarray:
@@ -173,7 +166,7 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
         r = pix - p.obs_xy
         w = 1.0 / (1.0 + (r**2).sum(1) / s2)  # IRLS weights of the Cauchy loss
         # camera-side Jacobian per observation: (N, 2, d) = [pose 6 | free intrinsics k_max]
-        Jc = np.concatenate([J_X @ -_skew_batch(Xc), J_X, J_U @ maps[oc]], axis=2)  # (N, 2, d)
+        Jc = np.concatenate([J_X @ -skew(Xc), J_X, J_U @ maps[oc]], axis=2)  # (N, 2, d)
         Jc[:, :, :6] *= (pose_col[oi] >= 0)[:, None, None]
         J_pt = J_X @ R_o  # (N, 2, 3)
         # normal-equation blocks

@@ -17,6 +17,8 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from recon.geometry import skew
+
 
 @dataclass
 class Correspondences:
@@ -45,14 +47,6 @@ class StructurelessPose:
     scale_support: int  # inliers that fix the distance (2D-3D, or 2D-2D with other than the reference)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
-                     np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
 def _homogeneous(x: np.ndarray) -> np.ndarray:
     return np.c_[x, np.ones(len(x))]
 
@@ -61,7 +55,7 @@ def sampson_residuals(R: np.ndarray, t: np.ndarray, c: Correspondences) -> np.nd
     """Signed Sampson distances (normalised units) of the 2D-2D correspondences for pose (R, t)."""
     R_rel = R @ np.transpose(c.R, (0, 2, 1))
     t_rel = t - np.einsum("nij,nj->ni", R_rel, c.t)
-    E = _skew(t_rel) @ R_rel
+    E = skew(t_rel) @ R_rel
     xk, xj = _homogeneous(c.x_new), _homogeneous(c.x_reg)
     Ex = np.einsum("nij,nj->ni", E, xj)
     Etx = np.einsum("nji,nj->ni", E, xk)
