@@ -138,11 +138,15 @@ class IncrementalMapper:
         """Reprojection errors (pixels) and depths of point(s) X — one (3,) or one per element — in
         the images of ``elements`` (rows of image index, keypoint index)."""
         imgs = elements[:, 0]
-        R = np.stack([model.R[i] for i in imgs])
-        t = np.stack([model.t[i] for i in imgs])
+        images, at = np.unique(imgs, return_inverse=True)
+        R = np.stack([model.R[i] for i in images])[at]
+        t = np.stack([model.t[i] for i in images])[at]
         Xc = np.einsum("nij,nj->ni", R, np.broadcast_to(X, (len(imgs), 3))) + t
         pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
-        obs = np.stack([self.data.keypoints[i][k] for i, k in elements])
+        obs = np.empty((len(imgs), 2))
+        for n, i in enumerate(images):
+            mine = at == n
+            obs[mine] = self.data.keypoints[i][elements[mine, 1]]
         return np.linalg.norm(pix - obs, axis=1), Xc[:, 2]
 
     # --- initialisation -------------------------------------------------------------------------
@@ -262,14 +266,14 @@ class IncrementalMapper:
 
     def _attach_observations(self, model: Model, image: int, kps: np.ndarray) -> None:
         """Activate the new image's observations of triangulated tracks that its pose agrees with."""
-        tr = self.tracks.of_keypoint[image]
-        for k in kps:
-            track = int(tr[k])
-            el = self.tracks.elements[track]
-            pos = np.nonzero(el[:, 0] == image)[0][0]
-            err, depth = self._obs_errors(model, model.points[track], el[pos : pos + 1])
-            if err[0] < self.opt.max_reproj_error and depth[0] > 0:
-                model.active[track][pos] = True
+        tracks = self.tracks.of_keypoint[image][kps].astype(int)
+        if len(tracks):
+            X = np.stack([model.points[track] for track in tracks])
+            err, depth = self._obs_errors(model, X, np.c_[np.full(len(kps), image), kps])
+            for track, ok in zip(tracks, (err < self.opt.max_reproj_error) & (depth > 0)):
+                if ok:
+                    el = self.tracks.elements[track]
+                    model.active[track][np.nonzero(el[:, 0] == image)[0][0]] = True
         self.failures.pop(image, None)
 
     def _triangulate_image(self, model: Model, image: int) -> int:
