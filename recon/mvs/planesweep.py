@@ -114,9 +114,9 @@ def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, optio
     near, far = c_range
     n = num_planes(K_ref, w, h, sources, c_range, options, normal)
     inv = np.linspace(1.0 / near, 1.0 / far, n)
-    volume = np.empty((h, w, n), np.uint8)
+    planes = np.empty((n, h, w), np.uint8)  # plane-major while filled (one contiguous write per plane)
     ones = [np.ones(img.shape, np.uint8) for img, *_ in sources]
-    denom_r = std_r + np.float32(1e-3)
+    half_over_r = np.float32(0.5) / (std_r + np.float32(1e-3))
     for d, inverse_c in enumerate(inv):
         best = second = None
         seen = np.zeros((h, w), np.uint8)  # sources that see the pixel on this plane
@@ -127,9 +127,19 @@ def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, optio
             # where the source sees the pixel (a warped mask: box filters would spread NaN borders)
             inside = cv2.warpPerspective(ones[s], H, (w, h), flags=cv2.INTER_NEAREST | flags)
             mean_s = _box(warped, win)
-            cov = _box(warped * ref, win) - mean_s * mean_r
-            std_s = np.sqrt(np.maximum(_box(warped * warped, win) - mean_s * mean_s, 0))
-            cost = (1 - np.clip(cov / (denom_r * (std_s + np.float32(1e-3))), -1, 1)) * np.float32(0.5)
+            cov = _box(warped * ref, win)
+            cov -= mean_s * mean_r
+            std_s = _box(warped * warped, win)
+            std_s -= mean_s * mean_s
+            np.maximum(std_s, 0, out=std_s)
+            np.sqrt(std_s, out=std_s)
+            std_s += np.float32(1e-3)
+            # cost = ½ (1 − NCC), NCC clipped to [−1, 1]
+            cost = cov
+            cost *= half_over_r
+            cost /= std_s
+            np.clip(cost, -0.5, 0.5, out=cost)
+            np.subtract(np.float32(0.5), cost, out=cost)
             cost[inside == 0] = 1.0
             seen += inside
             if k == 1 or len(sources) == 1:
@@ -137,13 +147,16 @@ def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, optio
             elif best is None:
                 best, second = cost, np.full_like(cost, 1.0)
             else:  # running smallest two
-                second = np.minimum(second, np.maximum(best, cost))
-                best = np.minimum(best, cost)
+                np.minimum(second, np.maximum(best, cost), out=second)
+                np.minimum(best, cost, out=best)
         # the best two where two sources see the pixel, else the one that does (the scene's edges), its
         # cost raised by ``single_source_penalty`` (one comparison is weaker evidence than two)
         aggregated = best if second is None else np.where(
             seen >= 2, (best + second) * np.float32(0.5), np.minimum(best + np.float32(options.single_source_penalty), 1))
-        volume[:, :, d] = np.round(aggregated * COST_LEVELS).astype(np.uint8)
+        aggregated *= np.float32(COST_LEVELS)
+        planes[d] = np.rint(aggregated, out=aggregated)
+    volume = np.ascontiguousarray(planes.transpose(1, 2, 0))  # (h, w, n) for the aggregation
+    del planes
     guide = np.clip(ref, 0, 255).astype(np.uint8)
     smoothed = aggregate(volume, guide, options.p1, options.p2, paths=((0, 1), (0, -1), (1, 0), (-1, 0)))
     index = winner_take_all(smoothed, options.uniqueness)

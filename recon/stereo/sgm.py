@@ -51,10 +51,11 @@ def _aggregate_path(cost: np.ndarray, gray: np.ndarray, dy: int, dx: int, p1: in
     xs = range(w) if dx > 0 else range(w - 1, -1, -1)
     prev = None
     g = gray.astype(np.int32)
+    p1_, p2_ = np.uint16(p1), np.uint16(p2)  # uint16 throughout: L − min L stays within cost + P2
     for x in xs:
-        c = cost[:, x, :].astype(np.int32)
+        c = cost[:, x, :]
         if prev is None:
-            cur = c
+            cur = c.astype(np.uint16)
         else:
             if dy:  # the previous pixel on a diagonal path is one row up (dy = 1) or down
                 prev = np.roll(prev, dy, axis=0)
@@ -64,15 +65,21 @@ def _aggregate_path(cost: np.ndarray, gray: np.ndarray, dy: int, dx: int, p1: in
             else:
                 prev_g = g[:, x - dx]
             edge = np.abs(g[:, x] - prev_g)
-            p2_eff = np.maximum(p1 + 1, p2 // (1 + edge // 8))[:, None]
             best = prev.min(axis=1, keepdims=True)
-            up = np.empty_like(prev)
-            up[:, :-1] = prev[:, 1:]
-            up[:, -1] = prev[:, -1] + p2
-            down = np.empty_like(prev)
-            down[:, 1:] = prev[:, :-1]
-            down[:, 0] = prev[:, 0] + p2
-            cur = c + np.minimum(np.minimum(prev, np.minimum(up, down) + p1), best + p2_eff) - best
+            jump = best + np.maximum(p1 + 1, p2 // (1 + edge // 8)).astype(np.uint16)[:, None]
+            # min(L(d), L(d ± 1) + P1, min L + P2'), less min L, plus the cost
+            step = np.empty_like(prev)
+            if n > 1:
+                np.minimum(prev[:, 2:], prev[:, :-2], out=step[:, 1:-1])
+                step[:, 0], step[:, -1] = prev[:, 1], prev[:, -2]
+            else:
+                step[:] = prev + p2_
+            step += p1_
+            np.minimum(step, prev, out=step)
+            np.minimum(step, jump, out=step)
+            step -= best
+            step += c
+            cur = step
         out[:, x, :] = cur
         prev = cur
     return out
