@@ -87,52 +87,77 @@ class IncrementalMapper:
             self.normalised_cache[key] = unproject(self.data.keypoints[image], model.unified[cam])
         return self.normalised_cache[key][kp_idx]
 
-    def _triangulate(self, model: Model, track: int) -> bool:
-        """Robust triangulation of a track's registered observations.
+    def _triangulate(self, model: Model, tracks) -> int:
+        """Robust triangulation of the tracks' registered observations; returns how many got a point.
 
-        Every pair of observations (up to ``MAX_TRIANGULATION_PAIRS``) proposes a point; the one
-        that the most observations agree with (reprojection error, positive depth), from a pair
-        seeing it under at least the minimum angle, is refined by multi-view DLT on its inliers.
-        Observations that disagree (a wrong match joined into the track) stay inactive.
+        Every pair of a track's observations (up to ``MAX_TRIANGULATION_PAIRS``) proposes a point;
+        the one that the most observations agree with (reprojection error, positive depth), from a
+        pair seeing it under at least the minimum angle, is refined by multi-view DLT on its inliers.
+        Observations that disagree (a wrong match joined into the track) stay inactive. Tracks are
+        processed together, grouped by their number of registered observations.
         """
-        el = self.tracks.elements[track]
-        reg = np.nonzero([i in model.R for i in el[:, 0]])[0]
-        if len(reg) < 2:
-            return False
-        obs = el[reg]
-        Rs = np.stack([model.R[i] for i in obs[:, 0]])
-        ts = np.stack([model.t[i] for i in obs[:, 0]])
-        uv = np.stack([self._normalised(model, i, np.array([k]))[0] for i, k in obs])
-        centres = -np.einsum("nji,nj->ni", Rs, ts)
-        pairs = _observation_pairs(len(obs))
-        X = _dlt_pairs(Rs, ts, uv, pairs)
-        n_pairs, n_obs = len(pairs), len(obs)
-        errors, depths = self._obs_errors(model, np.repeat(X, n_obs, axis=0), np.tile(obs, (n_pairs, 1)))
-        inlier = ((errors < self.opt.max_reproj_error) & (depths > 0)).reshape(n_pairs, n_obs)
-        angle = _ray_angles_deg(X, centres[pairs[:, 0]], centres[pairs[:, 1]])
-        rows = np.arange(n_pairs)
-        valid = inlier[rows, pairs[:, 0]] & inlier[rows, pairs[:, 1]] & (angle >= self.opt.min_tri_angle_deg)
-        if not valid.any():
-            return False
-        score = np.where(valid, inlier.sum(1) - 1e-3 * errors.reshape(n_pairs, n_obs).clip(max=100).mean(1), -1)
-        best = int(np.argmax(score))
-        use = inlier[best]
-        X_best = X[best]
-        if use.sum() > 2:
-            refined = _dlt(Rs[use], ts[use], uv[use])
-            if refined is not None:
-                err, dep = self._obs_errors(model, refined, obs[use])
-                if ((err < self.opt.max_reproj_error) & (dep > 0)).all():
-                    X_best = refined
-        errors, depths = self._obs_errors(model, X_best, obs)
-        good = (errors < self.opt.max_reproj_error) & (depths > 0)
-        if good.sum() < 2 or _max_angle_deg(X_best, centres[good]) < self.opt.min_tri_angle_deg:
-            return False
-        active = np.zeros(len(el), bool)
-        active[reg[good]] = True
-        model.points[track] = X_best
-        model.active[track] = active
-        return True
+        registered = np.zeros(self.n_images, bool)
+        registered[list(model.R)] = True
+        by_length: dict[int, list] = {}
+        for track in tracks:
+            reg = np.nonzero(registered[self.tracks.elements[track][:, 0]])[0]
+            if len(reg) >= 2:
+                by_length.setdefault(len(reg), []).append((int(track), reg))
+        return sum(self._triangulate_group(model, items) for items in by_length.values())
+
+    def _triangulate_group(self, model: Model, items: list) -> int:
+        """``_triangulate`` for tracks with the same number L of registered observations."""
+        n_t, L = len(items), len(items[0][1])
+        obs = np.stack([self.tracks.elements[track][reg] for track, reg in items])  # (T, L, 2)
+        images = obs[..., 0]
+        R_of = np.zeros((self.n_images, 3, 3))
+        t_of = np.zeros((self.n_images, 3))
+        for i in model.R:
+            R_of[i], t_of[i] = model.R[i], model.t[i]
+        Rs, ts = R_of[images], t_of[images]
+        uv = np.empty((n_t, L, 2))
+        for i in np.unique(images):
+            mine = images == i
+            uv[mine] = self._normalised(model, int(i), obs[..., 1][mine])
+        centres = -np.einsum("tlji,tlj->tli", Rs, ts)
+        pairs = _observation_pairs(L)
+        n_p = len(pairs)
+        rows = _dlt_rows(Rs, ts, uv)  # (T, L, 2, 4)
+        Xh = np.linalg.svd(np.concatenate([rows[:, pairs[:, 0]], rows[:, pairs[:, 1]]], axis=2))[2][..., -1, :]
+        X = Xh[..., :3] / np.where(np.abs(Xh[..., 3:]) < 1e-12, 1e-12, Xh[..., 3:])  # (T, P, 3)
+        errors, depths = self._obs_errors(model, np.repeat(X, L, axis=1).reshape(-1, 3),
+                                          np.repeat(obs[:, None], n_p, axis=1).reshape(-1, 2))
+        errors, depths = errors.reshape(n_t, n_p, L), depths.reshape(n_t, n_p, L)
+        inlier = (errors < self.opt.max_reproj_error) & (depths > 0)
+        angle = _ray_angles_deg(X.reshape(-1, 3), centres[:, pairs[:, 0]].reshape(-1, 3),
+                                centres[:, pairs[:, 1]].reshape(-1, 3)).reshape(n_t, n_p)
+        p_idx = np.arange(n_p)
+        valid = inlier[:, p_idx, pairs[:, 0]] & inlier[:, p_idx, pairs[:, 1]] & (angle >= self.opt.min_tri_angle_deg)
+        score = np.where(valid, inlier.sum(2) - 1e-3 * errors.clip(max=100).mean(2), -1)
+        t_idx = np.arange(n_t)
+        best = score.argmax(axis=1)
+        use = inlier[t_idx, best]  # (T, L)
+        X_best = X[t_idx, best]
+        for count in np.unique(use.sum(1)):
+            refine = np.nonzero(valid.any(1) & (use.sum(1) == count))[0] if count > 2 else []
+            if len(refine) == 0:
+                continue
+            Xr = np.linalg.svd(rows[refine][use[refine]].reshape(len(refine), 2 * count, 4))[2][:, -1]
+            finite = np.abs(Xr[:, 3]) >= 1e-12
+            refine, Xr = refine[finite], Xr[finite, :3] / Xr[finite, 3:]
+            err, dep = self._obs_errors(model, np.repeat(Xr, count, axis=0), obs[refine][use[refine]])
+            agree = ((err < self.opt.max_reproj_error) & (dep > 0)).reshape(len(refine), count).all(1)
+            X_best[refine[agree]] = Xr[agree]
+        errors, depths = self._obs_errors(model, np.repeat(X_best, L, axis=0), obs.reshape(-1, 2))
+        good = ((errors < self.opt.max_reproj_error) & (depths > 0)).reshape(n_t, L)
+        keep = valid.any(1) & (good.sum(1) >= 2) & (_max_angles_deg(X_best, centres, good) >= self.opt.min_tri_angle_deg)
+        for k in np.nonzero(keep)[0]:
+            track, reg = items[k]
+            active = np.zeros(len(self.tracks.elements[track]), bool)
+            active[reg[good[k]]] = True
+            model.points[track] = X_best[k]
+            model.active[track] = active
+        return int(keep.sum())
 
     def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray):
         """Reprojection errors (pixels) and depths of point(s) X — one (3,) or one per element — in
@@ -278,20 +303,10 @@ class IncrementalMapper:
 
     def _triangulate_image(self, model: Model, image: int) -> int:
         tr = self.tracks.of_keypoint[image]
-        new = 0
-        for track in np.unique(tr[tr >= 0]):
-            if int(track) not in model.points and self._triangulate(model, int(track)):
-                new += 1
-        return new
+        return self._triangulate(model, [t for t in np.unique(tr[tr >= 0]) if int(t) not in model.points])
 
     def _retriangulate(self, model: Model) -> int:
-        registered = np.zeros(self.n_images, bool)
-        registered[list(model.R)] = True
-        new = 0
-        for track, el in enumerate(self.tracks.elements):
-            if track not in model.points and registered[el[:, 0]].sum() >= 2 and self._triangulate(model, track):
-                new += 1
-        return new
+        return self._triangulate(model, [t for t in range(len(self.tracks.elements)) if t not in model.points])
 
     # --- bundle adjustment ----------------------------------------------------------------------
     def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
@@ -395,8 +410,7 @@ class IncrementalMapper:
         fixed = {i}
         self.log.info(f"[sfm] model {len(used) and 'next' or 'first'}: initial pair {i}, {j}")
         tr_i = self.tracks.of_keypoint[i]
-        for track in np.unique(tr_i[tr_i >= 0]):
-            self._triangulate(model, int(track))
+        self._triangulate(model, np.unique(tr_i[tr_i >= 0]))
         self._bundle_adjust(model, None, refine_intrinsics=False, fixed=fixed)
         last_global = 2
         excluded = set(used)
@@ -483,26 +497,9 @@ def _observation_pairs(n: int) -> np.ndarray:
 
 
 def _dlt_rows(Rs, ts, uv) -> np.ndarray:
-    """The two DLT rows u·P₃ − P₁, v·P₃ − P₂ of each observation: (n, 2, 4)."""
-    P = np.concatenate([Rs, ts[:, :, None]], axis=2)
-    return np.stack([uv[:, :1] * P[:, 2] - P[:, 0], uv[:, 1:] * P[:, 2] - P[:, 1]], axis=1)
-
-
-def _dlt_pairs(Rs, ts, uv, pairs) -> np.ndarray:
-    """Two-view DLT point (P, 3) of each observation pair (points at infinity become far away)."""
-    rows = _dlt_rows(Rs, ts, uv)
-    A = np.concatenate([rows[pairs[:, 0]], rows[pairs[:, 1]]], axis=1)
-    X = np.linalg.svd(A)[2][:, -1]
-    w = np.where(np.abs(X[:, 3]) < 1e-12, 1e-12, X[:, 3])
-    return X[:, :3] / w[:, None]
-
-
-def _dlt(Rs, ts, uv) -> np.ndarray | None:
-    """Multi-view DLT point (3,) of observations with poses (Rs, ts) and normalised coordinates uv."""
-    X = np.linalg.svd(_dlt_rows(np.asarray(Rs), np.asarray(ts), np.asarray(uv)).reshape(-1, 4))[2][-1]
-    if abs(X[3]) < 1e-12:
-        return None
-    return X[:3] / X[3]
+    """The two DLT rows u·P₃ − P₁, v·P₃ − P₂ of each observation: (..., 2, 4) for (..., 3, 3) poses."""
+    P = np.concatenate([Rs, ts[..., None]], axis=-1)
+    return np.stack([uv[..., :1] * P[..., 2, :] - P[..., 0, :], uv[..., 1:] * P[..., 2, :] - P[..., 1, :]], axis=-2)
 
 
 def _triangulate_two(n1, n2, R, t) -> np.ndarray:
@@ -518,8 +515,10 @@ def _ray_angles_deg(X: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray
     return np.degrees(np.arccos(np.clip(cos, -1, 1)))
 
 
-def _max_angle_deg(X: np.ndarray, centres) -> float:
-    rays = np.stack([X - c for c in centres])
-    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
-    cos = np.clip(rays @ rays.T, -1, 1)
-    return float(np.degrees(np.arccos(cos.min())))
+def _max_angles_deg(X: np.ndarray, centres: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per point X (T, 3): the largest angle between its rays from the centres (T, L, 3) where ``mask``."""
+    rays = X[:, None] - centres
+    rays /= np.maximum(np.linalg.norm(rays, axis=2, keepdims=True), 1e-12)
+    cos = np.clip(rays @ rays.transpose(0, 2, 1), -1, 1)
+    cos[~(mask[:, :, None] & mask[:, None, :])] = 1.0
+    return np.degrees(np.arccos(cos.min(axis=(1, 2))))

@@ -11,7 +11,7 @@ from recon.config import SfmOptions
 from recon.eval.poses import evaluate_poses, pose_auc, umeyama
 from recon.io.database import TwoViewGeometry
 from recon.sfm.ba import BAProblem, solve
-from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, _dlt
+from recon.sfm.mapper import IncrementalMapper, Model, SfmInput
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import build_tracks
 
@@ -45,10 +45,22 @@ def observe(X, R, t, unified, noise=0.5, seed=1, keep=0.8):
     return np.array(oi), np.array(op), np.concatenate(xy)
 
 
-def test_dlt_triangulation_is_exact_without_noise():
-    X, R, t, _ = ring_scene(4, 1)
-    uv = [((R[i] @ X[0] + t[i]) / (R[i] @ X[0] + t[i])[2])[:2] for i in range(4)]
-    np.testing.assert_allclose(_dlt(list(R), list(t), np.array(uv)), X[0], atol=1e-9)
+def test_triangulation_is_exact_without_noise_for_tracks_of_every_length():
+    """Tracks of 2 to 12 observations (two-view DLT, then multi-view DLT; past 11 views a subset of
+    the pairs proposes), triangulated together."""
+    X, R, t, unified = ring_scene(12, 11)
+    pix = [project(X @ R[i].T + t[i], unified) for i in range(12)]
+    # point k is seen by images 0 .. k + 1
+    pairs = {(i, i + 1): np.array([[k, k] for k in range(11) if k >= i], np.uint32) for i in range(11)}
+    data = SfmInput(pix, np.zeros(12, int), [2], unified[None], {})
+    mapper = IncrementalMapper(data, SfmOptions())
+    mapper.tracks = build_tracks([11] * 12, pairs)
+    model = Model(unified[None].copy(), R={i: R[i] for i in range(12)}, t={i: t[i] for i in range(12)})
+    assert mapper._triangulate(model, range(11)) == 11
+    for track, el in enumerate(mapper.tracks.elements):
+        k = int(el[0, 1])
+        assert len(el) == k + 2 and model.active[track].all()
+        np.testing.assert_allclose(model.points[track], X[k], atol=1e-9)
 
 
 def test_tracks_join_matches_and_split_inconsistent_ones():
@@ -140,7 +152,7 @@ def test_triangulation_ignores_observations_joined_by_a_wrong_match():
     mapper = IncrementalMapper(data, SfmOptions(min_tri_angle_deg=1.0))
     mapper.tracks = build_tracks([1] * 6, track)
     model = Model(unified[None].copy(), R={i: R[i] for i in range(6)}, t={i: t[i] for i in range(6)})
-    assert mapper._triangulate(model, 0)
+    assert mapper._triangulate(model, [0]) == 1
     np.testing.assert_allclose(model.points[0], X[0], atol=1e-6)
     assert model.active[0].tolist() == [True] * 4 + [False] * 2
 
