@@ -108,6 +108,8 @@ class SfmOptions:
     global_ba_growth: float = 1.2  # global BA when the model grew by this factor
     ba_loss_scale: float = 0.3  # Cauchy scale (px): 1 px let inexact matches bias temple rotations by 0.2°
     ba_max_iterations: int = 50  # global bundle adjustment
+    ba_function_tolerance: float = 1e-4  # global BAs while the model grows stop at this relative decrease
+    final_ba_function_tolerance: float = 1e-6  # ... and the final one at this
     local_ba_max_iterations: int = 10
     refine_focal: bool = True
     refine_extra: bool = True  # distortion parameters

@@ -310,7 +310,9 @@ class IncrementalMapper:
 
     # --- bundle adjustment ----------------------------------------------------------------------
     def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
-                       fixed: set[int], final: bool = False) -> None:
+                       fixed: set[int], final: bool = False, last: bool | None = None) -> None:
+        """One BA of the model's images (``variable``: only those, a local BA); ``final`` frees the
+        principal point; ``last`` (default: ``final``) uses the final tolerance."""
         images = sorted(model.R)
         img_index = {img: k for k, img in enumerate(images)}
         if variable is None:
@@ -337,7 +339,9 @@ class IncrementalMapper:
         if variable is not None:  # local: a few iterations, the global ones finish the job
             ba = BAOptions(self.opt.ba_loss_scale, self.opt.local_ba_max_iterations, 1e-4)
         else:
-            ba = BAOptions(self.opt.ba_loss_scale, self.opt.ba_max_iterations, 1e-6 if final else 1e-5)
+            last = final if last is None else last
+            tolerance = self.opt.final_ba_function_tolerance if last else self.opt.ba_function_tolerance
+            ba = BAOptions(self.opt.ba_loss_scale, self.opt.ba_max_iterations, tolerance)
         report = solve(problem, ba)
         model.ba_seconds += report.seconds
         model.ba_runs += 1
@@ -468,7 +472,7 @@ class IncrementalMapper:
             return
         self.log.info(f"[sfm] principal point moved {shift.max():.1f} px: kept fixed in the final BA")
         model.unified, model.R, model.t, model.points, model.active = before
-        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, last=True)
 
     def _local_window(self, model: Model, image: int) -> set[int]:
         """The new image and the registered images sharing most triangulated points with it."""
