@@ -119,6 +119,32 @@ def test_fused_cloud_and_mesh_against_the_ground_truth(dense_run, tmp_path, caps
     assert cloud.colors is not None and "views" in open(ws.root / "dense" / "fused.ply", "rb").read(400).decode("latin1")
 
 
+def test_tsdf_mesh_against_the_ground_truth(dense_run, tmp_path, capsys):
+    """``mesh.method = tsdf``: the depth maps integrated in a TSDF (Open3D), its surface scored like the
+    Poisson mesh (measured: F1 0.92, accuracy 0.95, completeness 0.89 at 0.5 % of the extent). Run on
+    a copy of the workspace: only the mesh stage runs again."""
+    import shutil
+
+    import trimesh
+
+    from recon.config import load_options
+    from recon.pipeline import Context, run_pipeline
+    from recon.workspace import Workspace
+
+    scene, ws = dense_run
+    shutil.copytree(ws.root, tmp_path / "ws")
+    options = load_options("default", ["dense.max_image_size=640", "mesh.method=tsdf"])
+    summary = run_pipeline(Context(Workspace(tmp_path / "ws"), options, logging.getLogger("test"), quiet=True),
+                           until="mesh")
+    assert summary["stages"]["dense"]["status"] == "cached" and summary["stages"]["mesh"]["status"] == "done"
+    mesh = trimesh.load(tmp_path / "ws" / "mesh" / "mesh.ply", force="mesh")
+    assert len(mesh.faces) > 10_000 and np.ptp(np.asarray(mesh.visual.vertex_colors)[:, :3]) > 50
+    samples, _ = trimesh.sample.sample_surface(mesh, 300_000, seed=0)
+    write_ply(tmp_path / "tsdf_points.ply", PointCloud(np.asarray(samples)))
+    scored = _score(Workspace(tmp_path / "ws"), scene, tmp_path / "tsdf_points.ply", capsys)
+    assert scored["f1"][0] >= 0.85, scored
+
+
 def test_exports_load(dense_run):
     import trimesh
 
