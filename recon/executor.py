@@ -65,6 +65,27 @@ def _measured(fn: Callable, item):
     return fn(item), peak_rss_mb()
 
 
+def chunk_size(n_items: int, workers: int, most: int = 16) -> int:
+    """Items per work unit for many short items: about 8 units per worker, at most ``most`` items each."""
+    return max(1, min(most, n_items // (8 * max(workers, 1))))
+
+
+def _each(job: tuple[Callable, list]) -> list:
+    """fn over a chunk of items: one work unit."""
+    fn, items = job
+    return [fn(item) for item in items]
+
+
+def _chunked(map_units, fn: Callable, items: list, chunk: int) -> Iterator[tuple[object, object]]:
+    """``map_units`` over chunks of ``chunk`` items, yielding (item, result) per item."""
+    if chunk <= 1:
+        yield from map_units(fn, items)
+        return
+    jobs = [(fn, items[k : k + chunk]) for k in range(0, len(items), chunk)]
+    for (_, group), results in map_units(_each, jobs):
+        yield from zip(group, results)
+
+
 class LocalExecutor:
     """A process pool, started on first use and kept for the whole run (``close`` ends it); results come
     back in completion order, with the peak memory of the workers."""
@@ -103,9 +124,15 @@ class LocalExecutor:
                 else:
                     os.environ[key] = value
 
-    def map_unordered(self, fn: Callable, items: Iterable) -> Iterator[tuple[object, object]]:
-        """Yields (item, fn(item)) as units finish; at most 2 × workers units are in flight."""
+    def map_unordered(self, fn: Callable, items: Iterable, chunk: int = 1) -> Iterator[tuple[object, object]]:
+        """Yields (item, fn(item)) as units finish; at most 2 × workers units are in flight, each of
+        ``chunk`` items (short items: fewer round trips, so the workers do not wait on the driver)."""
         items = list(items)
+        if self.workers == 1 or len(items) <= 1:
+            chunk = 1
+        return _chunked(self._map_units, fn, items, chunk)
+
+    def _map_units(self, fn: Callable, items: list) -> Iterator[tuple[object, object]]:
         if self.workers == 1 or len(items) <= 1:
             for item in items:
                 result, peak = _measured(fn, item)
@@ -157,10 +184,13 @@ class DaskExecutor:
         self.workers = max(1, len(self.client.scheduler_info()["workers"]))
         self.worker_peak_mb = 0.0
 
-    def map_unordered(self, fn: Callable, items: Iterable) -> Iterator[tuple[object, object]]:
+    def map_unordered(self, fn: Callable, items: Iterable, chunk: int = 1) -> Iterator[tuple[object, object]]:
+        """As ``LocalExecutor.map_unordered``."""
+        return _chunked(self._map_units, fn, list(items), chunk)
+
+    def _map_units(self, fn: Callable, items: list) -> Iterator[tuple[object, object]]:
         from distributed import as_completed
 
-        items = list(items)
         if not items:
             return
         futures = {}

@@ -68,8 +68,8 @@ def test_a_killed_dask_worker_loses_no_image(tmp_path):
     delivered = []
     original = executor.map_unordered
 
-    def recording(fn, items):
-        for item, result in original(fn, items):
+    def recording(fn, items, chunk=1):
+        for item, result in original(fn, items, chunk):
             delivered.append((getattr(fn, "__name__", ""), repr(item)))
             yield item, result
 

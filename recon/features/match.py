@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from recon.config import MatchOptions
+from recon.executor import chunk_size
 from recon.io.database import clear_read_cache, pair_id, read_cached
 from recon.workspace import Workspace
 
@@ -309,7 +310,8 @@ def run(ctx) -> dict:
         # group by first image so that workers reuse cached descriptors
         todo.sort(key=lambda t: (t.image_id1, t.image_id2))
         with ctx.progress(len(todo), "matches") as bar:
-            for task, matches in ctx.executor.map_unordered(match_pair, todo):
+            chunk = chunk_size(len(todo), ctx.executor.workers)
+            for task, matches in ctx.executor.map_unordered(match_pair, todo, chunk):
                 db.write_matches(task.image_id1, task.image_id2, matches)
                 bar.update()
         stored = db.num_matches()

@@ -22,6 +22,7 @@ import numpy as np
 
 from recon.camera import calibration_matrix, with_focal
 from recon.config import GeometryOptions, MatchOptions
+from recon.executor import chunk_size
 from recon.features.match import epipole_inside, guided_matches, unit_descriptors
 from recon.geometry import rotmat_to_quat
 from recon.geometry.two_view import essential_from_pose, refine_relative_pose, refine_relative_poses, sampson_errors
@@ -310,7 +311,8 @@ def _self_calibrate(ctx, db, images, pairs) -> tuple[list[dict], dict]:
     ]
     per_camera: dict[int, tuple[list, list, list]] = {cid: ([], [], []) for cid in untrusted}
     with ctx.progress(len(tasks), "self-calibration") as bar:
-        for task, result in ctx.executor.map_unordered(verify_pair, tasks):
+        chunk = chunk_size(len(tasks), ctx.executor.workers)
+        for task, result in ctx.executor.map_unordered(verify_pair, tasks, chunk):
             bar.update()
             if result is None:
                 continue
@@ -374,7 +376,8 @@ def run(ctx) -> dict:
             if pair_id(a, b) not in done
         ]
         with ctx.progress(len(todo), "geometry") as bar:
-            for task, geom in ctx.executor.map_unordered(verify_pair, todo):
+            chunk = chunk_size(len(todo), ctx.executor.workers)
+            for task, geom in ctx.executor.map_unordered(verify_pair, todo, chunk):
                 db.write_two_view_geometry(task.image_id1, task.image_id2, geom)
                 bar.update()
         stats = match_graph_statistics(db.two_view_geometries(), [im.image_id for im in images], opts)
