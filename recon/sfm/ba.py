@@ -249,9 +249,10 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
             new_residual = _residuals(p)
             new_cost = _cost((new_residual**2).sum(1), s2)
             if np.isfinite(new_cost) and new_cost < cost:
-                # Nielsen's update from the gain ratio of actual to predicted decrease
+                # Nielsen's update from the gain ratio of actual to predicted decrease (the model's
+                # decrease hᵀ(λDh − g) is of Σ r², the scale of the cost, twice the ½‖r‖² of LM's model)
                 predicted = (dc @ (lam * np.maximum(np.diag(U), 1e-9) * dc - g_c)
-                                   + np.sum(dp * (lam * np.maximum(np.einsum("nii->ni", V), 1e-9) * dp - g_p)))
+                             + np.sum(dp * (lam * np.maximum(np.einsum("nii->ni", V), 1e-9) * dp - g_p)))
                 rho = (cost - new_cost) / max(predicted, 1e-300)
                 lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
                 lam = max(lam, 1e-12)
