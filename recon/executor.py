@@ -127,10 +127,7 @@ class LocalExecutor:
     def map_unordered(self, fn: Callable, items: Iterable, chunk: int = 1) -> Iterator[tuple[object, object]]:
         """Yields (item, fn(item)) as units finish; at most 2 × workers units are in flight, each of
         ``chunk`` items (short items: fewer round trips, so the workers do not wait on the driver)."""
-        items = list(items)
-        if self.workers == 1 or len(items) <= 1:
-            chunk = 1
-        return _chunked(self._map_units, fn, items, chunk)
+        return _chunked(self._map_units, fn, list(items), chunk)
 
     def _map_units(self, fn: Callable, items: list) -> Iterator[tuple[object, object]]:
         if self.workers == 1 or len(items) <= 1:

@@ -196,10 +196,11 @@ def test_only_one_opencv_distribution_is_installed():
 def test_chunked_work_units_give_every_item_its_result():
     from recon.executor import LocalExecutor, chunk_size
 
-    executor = LocalExecutor(2)
-    try:
-        results = list(executor.map_unordered(abs, list(range(-10, 0)), 3))
-    finally:
-        executor.close()
-    assert sorted(results) == sorted((i, -i) for i in range(-10, 0))
+    for workers in (1, 2):  # in-process and in a pool
+        executor = LocalExecutor(workers)
+        try:
+            results = list(executor.map_unordered(abs, list(range(-10, 0)), 3))
+        finally:
+            executor.close()
+        assert sorted(results) == sorted((i, -i) for i in range(-10, 0))
     assert (chunk_size(120, 2), chunk_size(10, 2), chunk_size(10_000, 2)) == (7, 1, 16)
