@@ -65,7 +65,7 @@ def sift_features(gray: np.ndarray, opts: FeatureOptions) -> tuple[np.ndarray, n
             keypoints, desc = [keypoints[i] for i in order], desc[order]
     if desc is None or not keypoints:
         return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
-    pts = np.array([kp.pt for kp in keypoints], np.float64)
+    pts = cv2.KeyPoint_convert(keypoints).astype(np.float64)
     sx, sy = w / work.shape[1], h / work.shape[0]
     x = (pts[:, 0] + 0.5) * sx
     y = (pts[:, 1] + 0.5) * sy
@@ -112,8 +112,8 @@ def _largest_order(keypoints, cap: int) -> np.ndarray:
     response), with all their orientations: as COLMAP, the cap counts detections, not orientations,
     and keeps the large scales, which repeat across viewpoint and scale changes (sceaux: 27 454 verified
     inliers keeping the strongest responses, 59 938 keeping the largest)."""
-    if not keypoints:
-        return np.zeros(0, np.int64)
+    if len(keypoints) <= cap:  # no more locations than keypoints: nothing to cap
+        return np.arange(len(keypoints))
     order = np.lexsort(([-kp.response for kp in keypoints], [-kp.size for kp in keypoints]))
     location, count = _locations(keypoints)
     if count <= cap:

@@ -213,8 +213,8 @@ def epipole_inside(F: np.ndarray, size1, size2, margin: float) -> bool:
     return False
 
 
-def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, opts: MatchOptions) -> np.ndarray:
-    d1, d2 = unit_descriptors(desc1), unit_descriptors(desc2)
+def match_descriptors(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
+    """Matches (k, 2) of unit float32 descriptors, all against all (brute force or FLANN)."""
     use_flann = opts.matcher == "flann" or (
         opts.matcher == "auto" and min(len(d1), len(d2)) > opts.flann_min_features
     )
@@ -237,15 +237,14 @@ def largest_scale_reference(kps2, d1, d2, count: int) -> tuple[BestMatches, np.n
     return best, order
 
 
-def coarse_to_fine_matches(kps1, kps2, desc1, desc2, sizes, opts: MatchOptions) -> np.ndarray:
+def coarse_to_fine_matches(kps1, kps2, d1, d2, sizes, opts: MatchOptions) -> np.ndarray:
     """Matches along the epipolar lines of a fundamental matrix found in a first pass, else all against all.
 
     The first pass compares every feature of image 1 with the ``coarse_features`` largest-scale ones of
     image 2. Its matches give F (USAC); its best and second-best similarities also stand in the ratio
     test of the guided pass. Without a trustworthy F (too few inliers, or an epipole within the image:
     forward motion, where repeated structure along the lines would be matched) the comparison goes on
-    with the other features of image 2, all against all."""
-    d1, d2 = unit_descriptors(desc1), unit_descriptors(desc2)
+    with the other features of image 2, all against all. ``d1``, ``d2``: unit float32 descriptors."""
     best, order = largest_scale_reference(kps2, d1, d2, opts.coarse_features)
     coarse = best.matches(opts)
     if len(coarse) >= opts.coarse_min_inliers:
@@ -275,15 +274,15 @@ def match_pair(task: MatchTask) -> np.ndarray:
     """All-against-all matches (brute force or FLANN), or coarse to fine when both images have more than
     twice ``coarse_features`` and the brute force would be used."""
     opts = task.options
-    desc1 = read_cached(task.database, "descriptors", task.image_id1)
-    desc2 = read_cached(task.database, "descriptors", task.image_id2)
-    smaller = min(len(desc1), len(desc2))
+    d1 = read_cached(task.database, "descriptors", task.image_id1, unit_descriptors)
+    d2 = read_cached(task.database, "descriptors", task.image_id2, unit_descriptors)
+    smaller = min(len(d1), len(d2))
     brute = opts.matcher == "brute" or (opts.matcher == "auto" and smaller <= opts.flann_min_features)
     if brute and opts.coarse_features and smaller > 2 * opts.coarse_features:
         kps1 = read_cached(task.database, "keypoints", task.image_id1)
         kps2 = read_cached(task.database, "keypoints", task.image_id2)
-        return coarse_to_fine_matches(kps1, kps2, desc1, desc2, task.sizes, opts)
-    return match_descriptors(desc1, desc2, opts)
+        return coarse_to_fine_matches(kps1, kps2, d1, d2, task.sizes, opts)
+    return match_descriptors(d1, d2, opts)
 
 
 def clear(ws: Workspace) -> None:

@@ -40,11 +40,32 @@ def _usac(method: str) -> int:
     return {"magsac": cv2.USAC_MAGSAC, "lo-ransac": cv2.USAC_DEFAULT, "ransac": cv2.RANSAC}[method]
 
 
+def max_iterations(n: int, sample_size: int, opts: GeometryOptions) -> int:
+    """RANSAC iterations for ``n`` matches: ``opts.max_iters``, or fewer when even the fewest inliers a pair
+    is accepted with (``min_num_inliers``, ``min_inlier_ratio``) are a large share of the matches.
+
+    A model with m inliers among n is drawn (all ``sample_size`` from the inliers) with probability
+    p = C(m, s) / C(n, s) per iteration; log(1 - confidence) / log(1 - p) iterations find it with the
+    set confidence. A pair with a model of fewer inliers is rejected anyway. Without the bound, pairs
+    with 15–40 chance matches (79 of temple's 120) run all 10 000 iterations: 75 % of the verification."""
+    m = max(opts.min_num_inliers, int(np.ceil(opts.min_inlier_ratio * n)))
+    if m >= n:
+        return 1
+    p = np.prod([(m - k) / (n - k) for k in range(sample_size)])
+    if p <= 0:
+        return opts.max_iters
+    if p >= 1:
+        return 1
+    needed = np.log(1 - opts.confidence) / np.log1p(-p)
+    return int(min(opts.max_iters, max(1, np.ceil(needed))))
+
+
 def estimate_fundamental(p1, p2, opts: GeometryOptions):
     """F (x2ᵀ F x1 = 0, pixels) and the inlier mask; (None, empty) when it fails."""
     if len(p1) < 8:
         return None, np.zeros(len(p1), bool)
-    F, mask = cv2.findFundamentalMat(p1, p2, _usac(opts.method), opts.max_error, opts.confidence, opts.max_iters)
+    F, mask = cv2.findFundamentalMat(p1, p2, _usac(opts.method), opts.max_error, opts.confidence,
+                                     max_iterations(len(p1), 7, opts))
     if F is None or F.shape != (3, 3):
         return None, np.zeros(len(p1), bool)
     return F, mask.ravel().astype(bool)
@@ -53,8 +74,8 @@ def estimate_fundamental(p1, p2, opts: GeometryOptions):
 def estimate_homography(p1, p2, opts: GeometryOptions):
     if len(p1) < 4:
         return None, np.zeros(len(p1), bool)
-    H, mask = cv2.findHomography(p1, p2, _usac(opts.method), opts.max_error, maxIters=opts.max_iters,
-                                 confidence=opts.confidence)
+    H, mask = cv2.findHomography(p1, p2, _usac(opts.method), opts.max_error,
+                                 maxIters=max_iterations(len(p1), 4, opts), confidence=opts.confidence)
     if H is None:
         return None, np.zeros(len(p1), bool)
     return H, mask.ravel().astype(bool)
@@ -74,7 +95,7 @@ def estimate_essential(n1, n2, focal: float, opts: GeometryOptions, start=None):
         E, mask = start
     else:
         E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), _usac(opts.method), opts.confidence, threshold,
-                                       maxIters=opts.max_iters)
+                                       maxIters=max_iterations(len(n1), 5, opts))
         if E is None or E.shape != (3, 3):
             return None, np.zeros(len(n1), bool), None, None
         mask = mask.ravel().astype(bool)
@@ -212,29 +233,32 @@ def focal_cost_curve(task: FocalCurveTask) -> np.ndarray:
     return np.log1p((r * focals[:, None]) ** 2).sum(axis=1)
 
 
+def _parabola_vertex(values: np.ndarray, j: int) -> float:
+    """Offset (in grid steps, within ±1) of the vertex of the parabola through ``values[j - 1 : j + 2]``."""
+    c0, c1, c2 = values[j - 1 : j + 2]
+    curvature = c0 - 2 * c1 + c2
+    return float(np.clip(0.5 * (c0 - c2) / curvature, -1, 1)) if curvature > 0 else 0.0
+
+
 def refine_focal(executor, points: list[tuple[np.ndarray, np.ndarray]], weights: list[float], focal: float,
                  cx: float, cy: float, opts: GeometryOptions) -> float:
     """Refine a self-calibrated focal by minimising the robust Sampson error (pixels) of the best 15 pairs,
     each with its own refined relative pose, over focal lengths within -20 %/+25 %: the summed cost on
-    a grid of 11 focals (4.5 % apart), then on 7 about its minimum (1.5 % apart), and the vertex of the
-    parabola through the best of those and its neighbours. The pairs run in parallel on ``executor``."""
+    a grid of 7 focals (7.7 % apart) and the vertex of the parabola (in log-focal) through the best of
+    them and its neighbours, then again on three focals 1.5 % apart about that vertex. The pairs run in
+    parallel on ``executor``."""
     best = np.argsort(weights)[::-1][:15]
 
     def total(focals: np.ndarray) -> np.ndarray:
         tasks = [FocalCurveTask(points[i][0], points[i][1], focals, cx, cy, opts.max_error) for i in best]
         return sum(curve for _, curve in executor.map_unordered(focal_cost_curve, tasks))
 
-    coarse = focal * np.geomspace(0.8, 1.25, 11)
-    i = int(np.argmin(total(coarse)))
-    step = coarse[1] / coarse[0]
-    fine = coarse[i] * step ** np.linspace(-1, 1, 7)
-    costs = total(fine)
-    j = int(np.clip(np.argmin(costs), 1, len(fine) - 2))
-    # the parabola's vertex in log-focal through (j - 1, j, j + 1), equally spaced
-    c0, c1, c2 = costs[j - 1 : j + 2]
-    curvature = c0 - 2 * c1 + c2
-    offset = 0.5 * (c0 - c2) / curvature if curvature > 0 else 0.0
-    return float(fine[j] * (fine[1] / fine[0]) ** np.clip(offset, -1, 1))
+    coarse = focal * np.geomspace(0.8, 1.25, 7)
+    costs = total(coarse)
+    j = int(np.clip(np.argmin(costs), 1, len(coarse) - 2))
+    centre = coarse[j] * (coarse[1] / coarse[0]) ** _parabola_vertex(costs, j)
+    fine = centre * 1.015 ** np.array([-1.0, 0.0, 1.0])
+    return float(centre * 1.015 ** _parabola_vertex(total(fine), 1))
 
 
 @dataclass
@@ -251,8 +275,12 @@ class VerifyTask:
     fh: tuple | None = None  # F, mask, H, mask from the self-calibration pass (the same matches)
 
 
+def _positions(keypoints: np.ndarray) -> np.ndarray:
+    return keypoints[:, :2].astype(np.float64)
+
+
 def _points(database: str, image_id: int) -> np.ndarray:
-    return read_cached(database, "keypoints", image_id)[:, :2].astype(np.float64)
+    return read_cached(database, "keypoints", image_id, _positions)
 
 
 def verify_pair(task: VerifyTask):
@@ -273,8 +301,8 @@ def verify_pair(task: VerifyTask):
             and not (task.sizes and epipole_inside(geom.F, *task.sizes, task.options.guided_epipole_margin))):
         # without the first pass's reference: with it the temple's weak pairs keep fewer matches (7 778
         # verified inliers, not 9 632) and our SfM's AUC@5 there (unknown focal) falls from 96 to 58
-        d1 = unit_descriptors(read_cached(task.database, "descriptors", task.image_id1))
-        d2 = unit_descriptors(read_cached(task.database, "descriptors", task.image_id2))
+        d1 = read_cached(task.database, "descriptors", task.image_id1, unit_descriptors)
+        d2 = read_cached(task.database, "descriptors", task.image_id2, unit_descriptors)
         guided = guided_matches(p1, p2, d1, d2, geom.F, task.options.max_error, task.match_options)
         if len(guided) > len(geom.inliers):
             regeom = verify_matches(p1, p2, guided, task.K1, task.K2, task.options)

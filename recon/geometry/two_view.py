@@ -101,13 +101,10 @@ def rodrigues(w: np.ndarray) -> np.ndarray:
 
 def _sampson_stack(E: np.ndarray, h1: np.ndarray, h2: np.ndarray) -> np.ndarray:
     """Sampson distances (k, m, n) of essential matrices (k, m, 3, 3) for points (k, 1, n, 3) (the last
-    coordinate 1), written out: numpy's batched product of 3 × 3 matrices is slow."""
-    e = [[E[..., i, j][..., None] for j in range(3)] for i in range(3)]  # each (k, m, 1)
-    u1, v1, u2, v2 = h1[..., 0], h1[..., 1], h2[..., 0], h2[..., 1]  # each (k, 1, n)
-    a = e[0][0] * u1 + e[0][1] * v1 + e[0][2]  # E x1
-    b = e[1][0] * u1 + e[1][1] * v1 + e[1][2]
-    c = e[2][0] * u1 + e[2][1] * v1 + e[2][2]
-    d = e[0][0] * u2 + e[1][0] * v2 + e[2][0]  # Eᵀ x2
-    f = e[0][1] * u2 + e[1][1] * v2 + e[2][1]
-    num = a * u2 + b * v2 + c
-    return num / np.maximum(np.sqrt(a * a + b * b + d * d + f * f), 1e-15)
+    coordinate 1): E x1 and Eᵀ x2 as one product each over the points held as columns."""
+    x1, x2 = np.swapaxes(h1, -1, -2), np.swapaxes(h2, -1, -2)  # (k, 1, 3, n)
+    ex1 = E @ x1  # (k, m, 3, n)
+    etx2 = np.swapaxes(E[..., :2], -1, -2) @ x2  # the first two rows of Eᵀ x2: (k, m, 2, n)
+    num = (ex1 * x2).sum(axis=-2)
+    den = np.sqrt(np.square(ex1[..., :2, :]).sum(axis=-2) + np.square(etx2).sum(axis=-2))
+    return num / np.maximum(den, 1e-15)

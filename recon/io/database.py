@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import sqlite3
 from collections import OrderedDict
+from collections.abc import Callable
 import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -290,20 +291,25 @@ class Database:
 
 
 _read_cache: OrderedDict = OrderedDict()
+_READ_CACHE_BYTES = 256 << 20  # per process: 64 images of 8192 float32 descriptors
 
 
-def read_cached(database: str, kind: str, image_id: int, capacity: int = 128) -> np.ndarray:
-    """Keypoints (``kind = "keypoints"``) or descriptors of one image, through a per-process LRU cache,
-    for workers that read the same images for many pairs. ``clear_read_cache`` before features change."""
-    key = (database, kind, image_id)
+def read_cached(database: str, kind: str, image_id: int, convert: Callable | None = None) -> np.ndarray:
+    """Keypoints (``kind = "keypoints"``) or descriptors of one image, passed through ``convert`` when
+    given, from a per-process LRU cache (at most 256 MiB) for workers that read the same images for many
+    pairs. ``clear_read_cache`` before features change."""
+    key = (database, kind, image_id, convert)
     if key in _read_cache:
         _read_cache.move_to_end(key)
         return _read_cache[key]
     with Database(database, readonly=True) as db:
         value = db.read_keypoints(image_id) if kind == "keypoints" else db.read_descriptors(image_id)
+    if convert is not None:
+        value = convert(value)
     _read_cache[key] = value
-    while len(_read_cache) > capacity:
-        _read_cache.popitem(last=False)
+    total = sum(v.nbytes for v in _read_cache.values())
+    while total > _READ_CACHE_BYTES and len(_read_cache) > 1:
+        total -= _read_cache.popitem(last=False)[1].nbytes
     return value
 
 

@@ -108,7 +108,7 @@ def test_mutual_ratio_matching_recovers_a_permutation(matcher):
     d2 = d1[perm] + rng.normal(0, 0.01, (500, 128)).astype(np.float32)
     q1 = np.minimum(255, np.round(d1 * 512)).astype(np.uint8)
     q2 = np.minimum(255, np.round(np.clip(d2, 0, None) / np.linalg.norm(np.clip(d2, 0, None), axis=1, keepdims=True) * 512)).astype(np.uint8)
-    m = match_descriptors(q1, q2, MatchOptions(matcher=matcher))
+    m = match_descriptors(unit_descriptors(q1), unit_descriptors(q2), MatchOptions(matcher=matcher))
     assert len(m) > 450
     assert np.all(perm[m[:, 1]] == m[:, 0])
 
@@ -118,7 +118,8 @@ def test_ratio_test_rejects_ambiguous_matches():
     d1 = rng.random((100, 128)).astype(np.float32)
     d2 = np.concatenate([d1, d1])  # every match has an identical twin: ambiguous
     q = lambda d: np.minimum(255, np.round(d / np.linalg.norm(d, axis=1, keepdims=True) * 512)).astype(np.uint8)
-    assert len(match_descriptors(q(d1), q(d2), MatchOptions())) == 0
+    u = lambda d: unit_descriptors(q(d))
+    assert len(match_descriptors(u(d1), u(d2), MatchOptions())) == 0
 
 
 def synthetic_pair(kind: str, n=400, seed=0, noise=0.3):
@@ -320,14 +321,15 @@ def test_coarse_to_fine_matching_finds_the_matches_and_falls_back_to_all_against
     kps2[perm] = kps2.copy()[np.arange(len(x1))]  # image 2's feature perm[k] keeps point k's scale
     kps2[:, :2] = x2
     opts = MatchOptions()
-    found = coarse_to_fine_matches(kps1, kps2, q1, q2, ((640, 480), (640, 480)), opts)
+    d1, d2 = unit_descriptors(q1), unit_descriptors(q2)
+    found = coarse_to_fine_matches(kps1, kps2, d1, d2, ((640, 480), (640, 480)), opts)
     right = perm[found[:, 0]] == found[:, 1]
     assert right.sum() >= 0.95 * shared.sum() and (~right).sum() <= 0.01 * len(found)
     # unrelated positions: no F, so every feature is compared with every other, as the brute force does
     shuffled = kps2.copy()
     shuffled[:, :2] = np.random.default_rng(2).uniform([0, 0], [640, 480], (len(x2), 2))
-    fallback = coarse_to_fine_matches(kps1, shuffled, q1, q2, ((640, 480), (640, 480)), opts)
-    brute = match_brute(unit_descriptors(q1), unit_descriptors(q2), opts)
+    fallback = coarse_to_fine_matches(kps1, shuffled, d1, d2, ((640, 480), (640, 480)), opts)
+    brute = match_brute(d1, d2, opts)
     assert {tuple(m) for m in fallback} == {tuple(m) for m in brute}
 
 
