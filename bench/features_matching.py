@@ -1,9 +1,11 @@
 """Features + matching + verification: recon against pycolmap (CPU), same images, same process.
 
-    python bench/features_matching.py DATASET_IMAGE_DIR [...] [--workers N]
+    python bench/features_matching.py DATASET_IMAGE_DIR [...] [--workers N] [--repeat N]
 
 Prints per dataset: our wall time (ingest → geometry), pycolmap's (extract_features + match_exhaustive,
-CPU, defaults), their ratio, and the verified inliers summed over pairs on each side.
+CPU, defaults), their ratio, and the verified inliers summed over pairs on each side. Each side runs
+``--repeat`` times, the two alternating, and the fastest run of each counts: on a shared machine single
+runs of either vary by ±20 %.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.installed import compile_recon  # noqa: E402
 
 
 def ours(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
@@ -54,16 +58,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("datasets", nargs="+", type=Path, help="image folders")
     parser.add_argument("--workers", type=int, default=0, help="processes/threads on both sides (0 = all cores)")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each side; the fastest counts")
     args = parser.parse_args()
     import os
 
     workers = args.workers or os.cpu_count()
+    compile_recon()
     print(f"{'dataset':<22} {'recon s':>8} {'colmap s':>9} {'ratio':>6} {'recon pairs/inliers':>20} "
           f"{'colmap pairs/inliers':>21}")
     for images in args.datasets:
-        with tempfile.TemporaryDirectory() as tmp:
-            t_ours, p_ours, n_ours = ours(images, Path(tmp), workers)
-            t_col, p_col, n_col = colmap(images, Path(tmp), workers)
+        t_ours = t_col = float("inf")
+        for _ in range(max(1, args.repeat)):
+            with tempfile.TemporaryDirectory() as tmp:
+                t, p_ours, n_ours = ours(images, Path(tmp), workers)
+                t_ours = min(t_ours, t)
+                t, p_col, n_col = colmap(images, Path(tmp), workers)
+                t_col = min(t_col, t)
         name = images.name if images.name != "images" else images.parent.name
         print(f"{name:<22} {t_ours:>8.1f} {t_col:>9.1f} {t_ours / t_col:>6.2f} {p_ours:>9}/{n_ours:<10} "
               f"{p_col:>9}/{n_col:<10}", flush=True)

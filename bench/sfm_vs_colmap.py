@@ -21,6 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.installed import compile_recon  # noqa: E402
+
 
 def images_of(dataset: Path) -> Path:
     return dataset / "images" if (dataset / "images").is_dir() else dataset
@@ -61,6 +63,7 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="recon option override")
     args = parser.parse_args()
     workers = args.workers or os.cpu_count()
+    compile_recon()
     print(f"{'dataset':<20} {'side':<22} {'images':>7} {'AUC@5':>6} {'rot° med':>9} {'reproj px':>9} "
           f"{'vs recon rot° med':>17} {'wall s':>7} {'MiB':>6} {'ratio':>6}")
     names = {"recon": "recon", "same_matches": "COLMAP (our matches)", "full": "COLMAP (own pipeline)"}

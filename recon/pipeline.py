@@ -41,10 +41,27 @@ class Context:
 
     def progress(self, total: int, desc: str):
         """A progress bar with ETA on stderr; silent with --quiet or when stderr is not a terminal."""
+        if self.quiet or not sys.stderr.isatty():
+            return _NoProgress()
         from tqdm import tqdm
 
-        disable = self.quiet or not sys.stderr.isatty()
-        return tqdm(total=total, desc=desc, unit="it", disable=disable, dynamic_ncols=True, leave=False)
+        return tqdm(total=total, desc=desc, unit="it", dynamic_ncols=True, leave=False)
+
+
+class _NoProgress:
+    """What a silent progress bar does: nothing (and no tqdm import, 0.08 s)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 @dataclass(frozen=True)
