@@ -108,8 +108,8 @@ class LocalExecutor:
 
     def start(self) -> None:
         """Start the worker processes now, so that they start up while the driver prepares the run (about
-        0.3 s of interpreter start and imports each); in-process (one worker) there is nothing to start."""
-        if self.workers > 1:
+        0.3 s of interpreter start and imports each); in-process (one worker), or once started, nothing."""
+        if self.workers > 1 and self._pool is None:
             pool = self._get_pool()
             for _ in range(self.workers):
                 pool.submit(_warm_up)

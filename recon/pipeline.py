@@ -149,14 +149,14 @@ def setup_logging(workspace: Workspace, quiet: bool) -> logging.Logger:
 
 def run_pipeline(ctx: Context, until: str | None = None) -> dict:
     """Run the stages in order up to and including ``until``; returns the summary."""
-    ctx.executor.start()
-    stages = _stages()
-    names = [s.name for s in stages]
-    if until is not None and until not in names:
-        raise ReconError(f"unknown stage {until!r} (stages: {', '.join(names)})")
-    last = names.index(until) if until else len(stages) - 1
+    if until is not None and until not in STAGE_NAMES:
+        raise ReconError(f"unknown stage {until!r} (stages: {', '.join(STAGE_NAMES)})")
+    last = STAGE_NAMES.index(until) if until else len(STAGE_NAMES) - 1
     ws = ctx.workspace
     state = ws.read_state()
+    if any(state.get(name, {}).get("status") != "done" for name in STAGE_NAMES[: last + 1]):
+        ctx.executor.start()  # a stage will run: the workers start while the driver prepares it
+    stages = _stages()
     summary = ws.read_summary()
     summary.update({"recon_version": __version__, "workspace": str(ws.root), "options": ctx.options.to_dict()})
     summary.setdefault("stages", {})
@@ -196,6 +196,7 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
         state[stage.name] = {"fingerprint": fp, "status": "running", "started": now()}
         ws.write_state(state)
         log.info(f"[{stage.name}] {'resuming' if resumed else 'running'}")
+        ctx.executor.start()  # when the state said every stage was done but options have changed
         reset_peak_rss()
         ctx.executor.worker_peak_mb = 0.0
         started, t0 = now(), time.perf_counter()

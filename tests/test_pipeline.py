@@ -59,6 +59,31 @@ def test_rerun_skips_finished_stages(tmp_path):
     assert (tmp_path / "ws" / "dense" / "fused.ply").exists()
 
 
+def test_a_cached_run_starts_no_worker_processes(tmp_path):
+    import logging
+
+    from recon.config import load_options
+    from recon.executor import LocalExecutor
+    from recon.pipeline import Context, run_pipeline
+    from recon.workspace import Workspace
+
+    imgs = copy_images(SAMPLE, tmp_path / "imgs", SAMPLE_FIVE[:3])
+    ws = Workspace(tmp_path / "ws")
+    ws.create(imgs)
+    pools = []
+
+    class Recording(LocalExecutor):
+        def _get_pool(self):
+            pools.append(run)
+            return super()._get_pool()
+
+    for run in range(2):
+        context = Context(ws, load_options("default"), logging.getLogger("test"), quiet=True, executor=Recording(2))
+        run_pipeline(context, until="pairs")
+    assert set(pools) == {0}  # only the first run asked for the pool
+    assert summary(tmp_path / "ws")["features"]["status"] == "cached"
+
+
 def test_option_change_reruns_that_stage_and_after(tmp_path):
     imgs = copy_images(SAMPLE, tmp_path / "imgs", SAMPLE_FIVE)
     run_recon(imgs, tmp_path / "ws", workers=1)
