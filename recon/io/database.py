@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import os
 import sqlite3
+import tempfile
 from collections import OrderedDict
 from collections.abc import Callable
-import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
