@@ -140,7 +140,7 @@ def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, optio
             cost /= std_s
             np.clip(cost, -0.5, 0.5, out=cost)
             np.subtract(np.float32(0.5), cost, out=cost)
-            cost[inside == 0] = 1.0
+            np.maximum(cost, np.float32(1) - inside, out=cost)  # 1 where the source does not see the pixel
             seen += inside
             if k == 1 or len(sources) == 1:
                 best = cost if best is None else np.minimum(best, cost)

@@ -106,17 +106,30 @@ def winner_take_all(volume: np.ndarray, uniqueness: float = 0.05) -> np.ndarray:
         return np.take_along_axis(volume, np.clip(d + offset, 0, n - 1)[:, :, None], 2)[:, :, 0].astype(np.float32)
 
     best, lo, hi = at(0), at(-1), at(1)
-    masked = volume.copy()
-    top = np.iinfo(volume.dtype).max if np.issubdtype(volume.dtype, np.integer) else np.inf
-    for k in (-1, 0, 1):
-        np.put_along_axis(masked, np.clip(d + k, 0, n - 1)[:, :, None], top, 2)
-    second = masked.min(axis=2).astype(np.float32)
+    second = _best_away_from(volume, d).astype(np.float32)
     denom = lo - 2 * best + hi
     inner = (d > 0) & (d < n - 1) & (denom > 0)
     offset = np.where(inner, (lo - hi) / (2 * np.where(denom > 0, denom, 1)), 0)
     disp = d + np.clip(offset, -0.5, 0.5)
     disp[best >= (1 - uniqueness) * second] = np.inf  # ties too: a flat region has no unique match
     return disp.astype(np.float32)
+
+
+def _best_away_from(volume: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Per pixel the lowest cost more than one disparity away from ``d``: on copies of a few rows at a
+    time (about 8 MiB, one buffer), not of the whole volume (0.4 s a plane family on a 640×480 view)."""
+    h, w, n = volume.shape
+    top = np.iinfo(volume.dtype).max if np.issubdtype(volume.dtype, np.integer) else np.inf
+    rows = max(1, (8 << 20) // max(w * n * volume.itemsize, 1))
+    buffer = np.empty((min(rows, h), w, n), volume.dtype)
+    out = np.empty((h, w), volume.dtype)
+    for r0 in range(0, h, rows):
+        chunk = buffer[: min(rows, h - r0)]
+        np.copyto(chunk, volume[r0 : r0 + len(chunk)])
+        for k in (-1, 0, 1):
+            np.put_along_axis(chunk, np.clip(d[r0 : r0 + len(chunk)] + k, 0, n - 1)[:, :, None], top, 2)
+        out[r0 : r0 + len(chunk)] = chunk.min(axis=2)
+    return out
 
 
 def right_disparity(volume: np.ndarray) -> np.ndarray:
