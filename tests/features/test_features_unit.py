@@ -14,7 +14,7 @@ from recon.features.match import (
     unit_descriptors,
 )
 from recon.features.verify import (
-    CALIBRATED, PANORAMIC, PLANAR, UNCALIBRATED, connected_component_sizes, self_calibrate_focal,
+    CALIBRATED, PANORAMIC, PLANAR, UNCALIBRATED, connected_component_sizes, max_iterations, self_calibrate_focal,
     verify_matches,
 )
 from recon.geometry import quat_to_rotmat, rotation_angle_deg, rotmat_to_quat, skew
@@ -159,6 +159,24 @@ def test_general_scene_is_calibrated_with_accurate_pose():
     F_true = np.linalg.inv(K).T @ skew(t) @ R @ np.linalg.inv(K)
     F = g.F / np.linalg.norm(g.F) * np.sign(g.F.ravel() @ F_true.ravel())
     assert np.abs(F - F_true / np.linalg.norm(F_true)).max() < 0.01
+
+
+def test_ransac_iterations_suffice_for_the_fewest_inliers_a_pair_is_accepted_with():
+    import math
+
+    opts = GeometryOptions()
+    # 25 matches: a pair needs 15 inliers; 7 of them are drawn with p = C(15, 7) / C(25, 7)
+    p = math.comb(15, 7) / math.comb(25, 7)
+    assert max_iterations(25, 7, opts) == math.ceil(math.log(1 - opts.confidence) / math.log(1 - p))
+    assert max_iterations(15, 7, opts) == 1  # all of them must be inliers: any sample will do
+    assert max_iterations(1000, 7, opts) == opts.max_iters  # 25 % inliers: the cap
+    assert max_iterations(30, 4, opts) < max_iterations(30, 7, opts)
+    # and so bounded, USAC finds such a model: 15 true correspondences among 25 matches
+    for seed in range(8):
+        x1, x2, m, K, *_ = synthetic_pair("general", n=25, seed=seed)
+        x2[:10] = np.random.default_rng(seed).uniform([0, 0], [640, 480], (10, 2))
+        g = verify_matches(x1, x2, m, None, None, opts)
+        assert g.config == UNCALIBRATED and (g.inliers[:, 0] >= 10).sum() == 15, seed
 
 
 def test_planar_and_pure_rotation_scenes_are_classified():
