@@ -51,11 +51,9 @@ def max_iterations(n: int, sample_size: int, opts: GeometryOptions) -> int:
     m = max(opts.min_num_inliers, int(np.ceil(opts.min_inlier_ratio * n)))
     if m >= n:
         return 1
-    p = np.prod([(m - k) / (n - k) for k in range(sample_size)])
-    if p <= 0:
+    p = np.prod([(m - k) / (n - k) for k in range(sample_size)])  # < 1: m < n
+    if p <= 0:  # fewer acceptable inliers than a sample
         return opts.max_iters
-    if p >= 1:
-        return 1
     needed = np.log(1 - opts.confidence) / np.log1p(-p)
     return int(min(opts.max_iters, max(1, np.ceil(needed))))
 
