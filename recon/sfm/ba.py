@@ -244,7 +244,7 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
             dc_full = np.r_[dc, 0.0]
             back = _sum_by_point((Wt @ dc_full[link_cols][:, :, None])[:, :, 0], link_starts, link_present, n_p)
             dp = (Vinv @ (-g_p - back)[:, :, None])[:, :, 0]
-            saved = (p.R.copy(), p.t.copy(), p.points.copy(), p.unified.copy())
+            saved = _parameters(p)
             _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col)
             new_residual = _residuals(p)
             new_cost = _cost((new_residual**2).sum(1), s2)
@@ -260,7 +260,7 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
                 if rho > 1.0:  # the model underestimates the decrease (IRLS steps fall short): extend
                     new_cost = _extend_step(p, dc, dp, new_cost, s2, (pose_col, intr_col, intr_k, pt_col))
                 break
-            p.R[:], p.t[:], p.points[:], p.unified[:] = saved
+            _restore(p, saved)
             lam *= nu
             nu *= 2
             if lam > 1e12:
@@ -277,6 +277,15 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     return report
 
 
+def _parameters(p: BAProblem) -> tuple:
+    """A copy of the problem's variables (poses, points, intrinsics), for ``_restore``."""
+    return p.R.copy(), p.t.copy(), p.points.copy(), p.unified.copy()
+
+
+def _restore(p: BAProblem, saved: tuple) -> None:
+    p.R[:], p.t[:], p.points[:], p.unified[:] = saved
+
+
 def _extend_step(p: BAProblem, dc, dp, cost: float, s2: float, layout, doublings: int = 3) -> float:
     """After an accepted step h: try 2h, 4h, ... (up to ``doublings`` times) along the same direction
     while the cost keeps falling; returns the cost where it stopped. Under a Cauchy loss whose scale
@@ -285,11 +294,11 @@ def _extend_step(p: BAProblem, dc, dp, cost: float, s2: float, layout, doublings
     iterations by a quarter and ended at lower costs."""
     scale = 1.0
     for _ in range(doublings):
-        kept = (p.R.copy(), p.t.copy(), p.points.copy(), p.unified.copy())
+        kept = _parameters(p)
         _apply(p, scale * dc, scale * dp, *layout)
         trial = _cost((_residuals(p) ** 2).sum(1), s2)
         if not trial < cost:
-            p.R[:], p.t[:], p.points[:], p.unified[:] = kept
+            _restore(p, kept)
             break
         cost, scale = trial, 2 * scale
     return cost
