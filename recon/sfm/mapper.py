@@ -103,17 +103,20 @@ class IncrementalMapper:
             reg = np.nonzero(registered[self.tracks.elements[track][:, 0]])[0]
             if len(reg) >= 2:
                 by_length.setdefault(len(reg), []).append((int(track), reg))
-        return sum(self._triangulate_group(model, items) for items in by_length.values())
-
-    def _triangulate_group(self, model: Model, items: list) -> int:
-        """``_triangulate`` for tracks with the same number L of registered observations."""
-        n_t, L = len(items), len(items[0][1])
-        obs = np.stack([self.tracks.elements[track][reg] for track, reg in items])  # (T, L, 2)
-        images = obs[..., 0]
-        R_of = np.zeros((self.n_images, 3, 3))
+        if not by_length:
+            return 0
+        R_of = np.zeros((self.n_images, 3, 3))  # the registered poses by image index
         t_of = np.zeros((self.n_images, 3))
         for i in model.R:
             R_of[i], t_of[i] = model.R[i], model.t[i]
+        return sum(self._triangulate_group(model, items, R_of, t_of) for items in by_length.values())
+
+    def _triangulate_group(self, model: Model, items: list, R_of: np.ndarray, t_of: np.ndarray) -> int:
+        """``_triangulate`` for tracks with the same number L of registered observations; ``R_of``,
+        ``t_of``: the registered poses by image index."""
+        n_t, L = len(items), len(items[0][1])
+        obs = np.stack([self.tracks.elements[track][reg] for track, reg in items])  # (T, L, 2)
+        images = obs[..., 0]
         Rs, ts = R_of[images], t_of[images]
         uv = np.empty((n_t, L, 2))
         for i in np.unique(images):
