@@ -229,3 +229,10 @@ def test_chunked_work_units_give_every_item_its_result():
             executor.close()
         assert sorted(results) == sorted((i, -i) for i in range(-10, 0))
     assert (chunk_size(120, 2), chunk_size(10, 2), chunk_size(10_000, 2)) == (7, 1, 16)
+
+
+def test_stage_names_follow_the_stages_in_order():
+    """``run_pipeline`` decides from ``STAGE_NAMES`` (before it imports the stages) which stages will run."""
+    from recon.pipeline import STAGE_NAMES, _stages
+
+    assert [stage.name for stage in _stages()] == STAGE_NAMES
