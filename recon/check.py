@@ -20,6 +20,7 @@ from pathlib import Path
 
 from recon import ReconError
 from recon.io.atomic import read_json, write_json
+from recon.io.colmap_model import write_reconstruction
 
 SIDES = ("same_matches", "full")
 
@@ -53,8 +54,7 @@ def _map(database: Path, images: Path, out: Path) -> bool:
     shutil.rmtree(out, ignore_errors=True)
     if models:
         best = max(models, key=lambda k: models[k].num_reg_images())
-        out.mkdir(parents=True)
-        models[best].write_binary(str(out))
+        write_reconstruction(models[best], out)
     shutil.rmtree(tmp, ignore_errors=True)
     return bool(models)
 

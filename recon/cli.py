@@ -1,15 +1,18 @@
-"""The ``recon`` command line. Exit codes: 0 done, 1 failure (one-line reason on stderr), 2 usage error,
-3 ``check-colmap --strict`` found a disagreement."""
+"""The ``recon`` command line. Exit codes: 0 done; 1 the job failed (one line on stderr: the reason and
+what to do); 2 a usage, option or preset error (before any work); 3 ``check-colmap --strict`` found a
+disagreement; 130 interrupted (SIGINT or SIGTERM), the work so far kept."""
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import signal
 import sys
 import traceback
 from pathlib import Path
 
-from recon import ReconError, __version__
+from recon import Interrupted, OptionError, ReconError, __version__
 from recon.export import FORMATS as EXPORT_FORMATS
 
 
@@ -17,7 +20,12 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     from recon.config import available_presets
     from recon.pipeline import STAGE_NAMES
 
-    p.add_argument("images", type=Path, help="folder of photographs (searched recursively; JPEG, PNG, TIFF)")
+    p.add_argument("images", type=Path, nargs="?",
+                   help="folder of photographs (searched recursively; JPEG, PNG, TIFF); default: the folder the "
+                        "workspace was made for")
+    p.add_argument("--images", dest="images_option", type=Path, metavar="DIR",
+                   help="the same as IMAGES: a workspace whose folder moved is re-pointed to DIR when its files "
+                        "are the same (names, sizes, content)")
     p.add_argument("-o", "--output", type=Path, required=True, metavar="WORKSPACE",
                    help="run directory; rerunning on it skips finished stages and resumes interrupted ones")
     p.add_argument("--preset", default="default",
@@ -206,20 +214,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cmd_report(args) -> int:
     from recon.report import build_report
-    from recon.workspace import Workspace
 
-    ws = Workspace(args.workspace)
-    ws.require()
+    ws = _read_only(args.workspace)
     print(f"wrote {build_report(ws, args.gt)}")
     return 0
 
 
-def _cmd_view(args) -> int:
-    from recon.report.view import show
+def _read_only(path: Path):
+    """The workspace at ``path`` for a command that reads it: no lock, but a note on stderr when a run is
+    writing it (what is read may change under the command)."""
     from recon.workspace import Workspace
 
-    ws = Workspace(args.workspace)
+    ws = Workspace(path)
     ws.require()
+    writer = ws.writer()
+    if writer:
+        print(f"recon: note: {path} is being written by {writer}; reading it as it is now, without a lock",
+              file=sys.stderr)
+    return ws
+
+
+def _cmd_view(args) -> int:
+    from recon.report.view import show
+
+    ws = _read_only(args.workspace)
     what = show(ws, args.what, args.screenshot)
     if args.screenshot:
         print(f"rendered the {what} into {args.screenshot}")
@@ -228,9 +246,8 @@ def _cmd_view(args) -> int:
 
 def _cmd_export(args) -> int:
     from recon.export import export
-    from recon.workspace import Workspace
 
-    Workspace(args.workspace).require()
+    _read_only(args.workspace)
     files = export(args.workspace, args.format, args.output, text=args.text, max_size=args.max_size)
     print(f"exported {args.format}: {len(files)} files in {args.output}")
     return 0
@@ -266,11 +283,12 @@ def _cmd_check_colmap(args) -> int:
     ws = Workspace(args.workspace)
     ws.require()
     options = RunOptions()
-    for key, value in (ws.read_summary().get("options") or {}).get("features", {}).items():
+    for key, value in (ws.read_summary(repair=False).get("options") or {}).get("features", {}).items():
         set_option(options, f"features.{key}", value)  # COLMAP's side runs at our processing size
     sides = (args.only.replace("-", "_"),) if args.only else SIDES
-    log = setup_logging(ws, args.json)
-    record = check_colmap(ws, options, args.gt, sides, log)
+    with ws.lock("check-colmap"):
+        log = setup_logging(ws, args.json)
+        record = check_colmap(ws, options, args.gt, sides, log)
     print(json.dumps(record, indent=2) if args.json else format_table(record, sides))
     return 3 if args.strict and record["flagged"] else 0
 
@@ -351,12 +369,13 @@ def _cmd_stereo(args) -> int:
 
 
 def _options_from_args(args):
-    from recon.config import load_options, set_option
+    """The run's options: the preset, ``--set`` and the flags, validated (``OptionError``: exit 2)."""
+    from recon.config import load_options, set_option, validate
 
     options = load_options(args.preset, args.overrides)
     if args.workers is not None:
         if args.workers < 1:
-            raise ReconError("--workers must be at least 1")
+            raise OptionError(f"--workers {args.workers}: must be at least 1")
         options.workers = args.workers
     if args.executor:
         options.executor = args.executor
@@ -370,37 +389,58 @@ def _options_from_args(args):
         set_option(options, "ingest.camera_params", args.camera_params)
     if args.fix_intrinsics:
         options.sfm.fix_intrinsics = True
-    if options.ingest.camera_params:
-        from recon.camera import parse_params
+    return validate(options)
 
-        parse_params(options.ingest.camera_model, options.ingest.camera_params)
-    return options
+
+def _images_folder(args) -> Path:
+    """The image folder of ``recon run``: IMAGES or --images, else the one the workspace remembers."""
+    from recon.io.atomic import DamagedFile, read_json
+    from recon.workspace import Workspace
+
+    if args.images and args.images_option and args.images.resolve() != args.images_option.resolve():
+        raise OptionError("give the image folder once: IMAGES or --images")
+    images = args.images or args.images_option
+    if images is None:
+        try:
+            meta = read_json(Workspace(args.output).meta_path)
+        except DamagedFile:
+            meta = None
+        if not meta or "images_dir" not in meta:
+            raise OptionError(f"{args.output} is not a workspace yet: give the folder of images")
+        images = Path(meta["images_dir"])
+    if not images.is_dir():
+        raise ReconError(f"{images}: not a folder of images")
+    return images
 
 
 def _cmd_run(args, until: str | None) -> int:
     from recon.pipeline import Context, run_pipeline, setup_logging
     from recon.workspace import Workspace
 
-    options = _options_from_args(args)
+    options = _options_from_args(args)  # before the workspace is created or touched
+    images = _images_folder(args)
     ws = Workspace(args.output)
-    ws.create(args.images)
-    log = setup_logging(ws, args.quiet)
-    log.debug(f"recon {__version__}: {' '.join(sys.argv)}")
-    ctx = Context(ws, options, log, quiet=args.quiet)
-    summary = run_pipeline(ctx, until=until or args.until)
-    if not args.quiet:
-        _print_info(ws)
-    if options.check_colmap and summary["stages"].get("sfm", {}).get("status") in ("done", "cached"):
-        from recon.check import check_colmap, format_table
-
-        record = check_colmap(ws, options, log=log)
+    with ws.lock("run"):
+        moved = ws.create(images)
+        log = setup_logging(ws, args.quiet)
+        log.debug(f"recon {__version__}: {' '.join(sys.argv)}")
+        if moved:
+            log.info(moved)
+        ctx = Context(ws, options, log, quiet=args.quiet)
+        summary = run_pipeline(ctx, until=until or args.until)
         if not args.quiet:
-            print(format_table(record))
-        if summary["stages"].get("report", {}).get("status") in ("done", "cached"):
-            from recon.report import build_report
+            _print_info(ws)
+        if options.check_colmap and summary["stages"].get("sfm", {}).get("status") in ("done", "cached"):
+            from recon.check import check_colmap, format_table
 
-            build_report(ws)  # with the comparison
-    log.debug("finished: " + json.dumps({k: v.get("status") for k, v in summary["stages"].items()}))
+            record = check_colmap(ws, options, log=log)
+            if not args.quiet:
+                print(format_table(record))
+            if summary["stages"].get("report", {}).get("status") in ("done", "cached"):
+                from recon.report import build_report
+
+                build_report(ws)  # with the comparison
+        log.debug("finished: " + json.dumps({k: v.get("status") for k, v in summary["stages"].items()}))
     return 0
 
 
@@ -419,14 +459,14 @@ def _print_info(ws) -> None:
 
 def _cmd_info(args) -> int:
     from recon.pipeline import workspace_info
-    from recon.workspace import Workspace
 
-    ws = Workspace(args.workspace)
+    ws = _read_only(args.workspace)
     if args.json:
         print(json.dumps(workspace_info(ws), indent=2))
     else:
-        ws.require()
         _print_info(ws)
+    for notice in ws.notices:
+        print(f"recon: note: {notice}", file=sys.stderr)
     return 0
 
 
@@ -448,7 +488,7 @@ def _cmd_eval_poses(args) -> int:
 
 
 def _model_dir(path: Path) -> Path:
-    model = path / "sparse" / "0" if (path / "workspace.json").exists() else path
+    model = _read_only(path).root / "sparse" / "0" if (path / "workspace.json").exists() else path
     if not model.is_dir():
         raise ReconError(f"{model}: no COLMAP model here")
     return model
@@ -473,7 +513,7 @@ def _cmd_eval_cloud(args) -> int:
     tolerances = _parse_floats(args.tolerances, "--tolerances")
     path = args.reconstruction
     if (path / "workspace.json").exists():
-        path = path / "dense" / "fused.ply"
+        path = _read_only(path).root / "dense" / "fused.ply"
     rec = read_point_cloud(path)
     gt = read_point_cloud(args.gt, mesh_samples=args.mesh_samples)
     points = rec.points
@@ -546,48 +586,110 @@ def _cmd_eval_stereo(args) -> int:
     return 0
 
 
+_COMMANDS = {
+    "run": lambda args: _cmd_run(args, None),
+    "sfm": lambda args: _cmd_run(args, "sfm"),
+    "info": lambda args: _cmd_info(args),
+    "report": lambda args: _cmd_report(args),
+    "view": lambda args: _cmd_view(args),
+    "export": lambda args: _cmd_export(args),
+    "merge": lambda args: _cmd_merge(args),
+    "check-colmap": lambda args: _cmd_check_colmap(args),
+    "calibrate": lambda args: _cmd_calibrate(args),
+    "stereo": lambda args: _cmd_stereo(args),
+    "eval poses": lambda args: _cmd_eval_poses(args),
+    "eval cloud": lambda args: _cmd_eval_cloud(args),
+    "eval stereo": lambda args: _cmd_eval_stereo(args),
+}
+
+
+def _terminate(signum, frame):
+    raise Interrupted(f"stopped by {signal.Signals(signum).name}")
+
+
+def environment_error(exc: BaseException) -> str | None:
+    """A one-line description of a failure of the machine rather than of recon (full disk, file-size limit,
+    read-only file system, permissions, memory), or None."""
+    import sqlite3
+
+    if isinstance(exc, MemoryError):
+        return "out of memory; use a machine with more memory, or smaller dense.max_image_size or fewer --workers"
+    if isinstance(exc, sqlite3.OperationalError):
+        text = str(exc)
+        if "full" in text or "disk I/O" in text:
+            return f"cannot write the database ({text}): the disk is full or a file-size limit was reached"
+        if "readonly" in text or "read-only" in text:
+            return f"cannot write the database ({text}): read-only file system or no permission"
+        return None
+    if not isinstance(exc, OSError):
+        return None
+    where = f": {exc.filename}" if exc.filename else ""
+    messages = {
+        errno.ENOSPC: f"disk full while writing{where}; free some space",
+        errno.EDQUOT: f"disk quota exceeded while writing{where}",
+        errno.EFBIG: f"file-size limit reached while writing{where} (ulimit -f)",
+        errno.EROFS: f"read-only file system{where}",
+        errno.EACCES: f"permission denied{where}",
+        errno.EPERM: f"operation not permitted{where}",
+        errno.ENOMEM: "out of memory",
+    }
+    if exc.errno in messages:
+        return messages[exc.errno]
+    if exc.errno is None and exc.args:  # ours: a short write or a file that does not read back
+        return str(exc.args[0])
+    return None
+
+
+def _log_traceback() -> bool:
+    """Append the current traceback to the workspace's log; False when it cannot be written."""
+    import logging
+
+    handlers = [h for h in logging.getLogger("recon").handlers if isinstance(h, logging.FileHandler)]
+    if not handlers:
+        return False
+    try:
+        with open(handlers[0].baseFilename, "a", encoding="utf-8") as log:
+            log.write(traceback.format_exc())
+        return True
+    except OSError:
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # exits with 2 on usage errors
+    command = f"eval {args.what}" if args.command == "eval" else args.command
+    if command in ("run", "sfm", "check-colmap"):
+        import pycolmap  # noqa: F401  (its import installs glog's SIGTERM handler, which must not replace ours)
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
-        if args.command == "run":
-            return _cmd_run(args, None)
-        if args.command == "sfm":
-            return _cmd_run(args, "sfm")
-        if args.command == "info":
-            return _cmd_info(args)
-        if args.command == "report":
-            return _cmd_report(args)
-        if args.command == "view":
-            return _cmd_view(args)
-        if args.command == "export":
-            return _cmd_export(args)
-        if args.command == "merge":
-            return _cmd_merge(args)
-        if args.command == "check-colmap":
-            return _cmd_check_colmap(args)
-        if args.command == "calibrate":
-            return _cmd_calibrate(args)
-        if args.command == "stereo":
-            return _cmd_stereo(args)
-        if args.command == "eval" and args.what == "poses":
-            return _cmd_eval_poses(args)
-        if args.command == "eval" and args.what == "cloud":
-            return _cmd_eval_cloud(args)
-        if args.command == "eval" and args.what == "stereo":
-            return _cmd_eval_stereo(args)
+        return _COMMANDS[command](args)
+    except OptionError as exc:
+        print(f"recon: error: {exc}", file=sys.stderr)
+        return 2
     except ReconError as exc:
         print(f"recon: error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("recon: interrupted; rerun the same command to resume", file=sys.stderr)
-        return 1
-    except Exception as exc:  # a bug: one line for the user, the traceback in the log
-        import logging
+    except BrokenPipeError:  # the reader of our output went away (recon info | head)
+        import os
 
-        logging.getLogger("recon").debug(traceback.format_exc())
-        print(f"recon: error: unexpected {type(exc).__name__}: {exc} (details in the workspace's log.txt)",
-              file=sys.stderr)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except (KeyboardInterrupt, Interrupted) as exc:
+        what = exc if isinstance(exc, Interrupted) else "interrupted"
+        print(f"recon: {what}; the work so far is kept: rerun the same command to resume", file=sys.stderr)
+        return 130
+    except Exception as exc:  # the machine's failure, or a bug: one line for the user
+        stage = getattr(exc, "recon_stage", "")
+        where = f"[{stage}] " if stage else ""
+        problem = environment_error(exc)
+        if problem is not None:
+            print(f"recon: error: {where}{problem}; finished stages are kept: rerun the same command to resume",
+                  file=sys.stderr)
+            return 1
+        logged = _log_traceback()
+        print(f"recon: error: {where}unexpected {type(exc).__name__}: {exc}"
+              + (" (details in the workspace's log.txt)" if logged else ""), file=sys.stderr)
         return 1
-    parser.error(f"unknown command {args.command}")
-    return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -1,4 +1,10 @@
-"""Options of every stage, presets from ``pipelines/*.toml`` and ``--set section.key=value`` overrides."""
+"""Options of every stage, presets from ``pipelines/*.toml`` and ``--set section.key=value`` overrides.
+
+Every option is a dataclass field declared with ``option(default, help, ...)``: its type is the
+default's, and ``choices``, ``min`` (inclusive), ``above`` (exclusive) and ``max`` bound it. ``validate``
+checks every field and the rules between fields, as COLMAP's ``Options::Check()``, before any work: a
+bad value is an ``OptionError`` (exit 2) naming the option.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +14,16 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from recon import ReconError
+from recon import OptionError
 
 # The repository's pipelines/ (editable install), or $RECON_PRESETS (the Docker image sets it).
 PRESET_DIR = Path(os.environ.get("RECON_PRESETS") or Path(__file__).resolve().parent.parent / "pipelines")
+
+
+def option(default, help: str, *, choices: tuple | None = None, min: float | None = None,
+           above: float | None = None, max: float | None = None):
+    """A dataclass field with its help text and the bounds ``validate`` checks."""
+    return field(default=default, metadata={"help": help, "choices": choices, "min": min, "above": above, "max": max})
 
 
 @dataclass
@@ -23,153 +35,171 @@ class IngestOptions:
     from EXIF, or is ``default_focal_factor * max(width, height)`` pixels as in COLMAP.
     """
 
-    camera_model: str = "SIMPLE_RADIAL"
-    camera_params: str = ""
-    single_camera: bool = False
-    default_focal_factor: float = 1.2
-    max_image_pixels: int = 178_956_970  # larger images are refused as decompression bombs
+    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model of every camera",
+                               choices=("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"))
+    camera_params: str = option("", "known intrinsics in COLMAP's order for the model (trusted); empty: from EXIF")
+    single_camera: bool = option(False, "one camera for all images")
+    default_focal_factor: float = option(1.2, "focal prior without EXIF: this × the longest side (px)", above=0)
+    max_image_pixels: int = option(178_956_970, "larger images are refused as decompression bombs", above=0)
+    keep_duplicates: bool = option(False, "use exact duplicate files (same content) more than once")
 
 
 @dataclass
 class FeatureOptions:
     """SIFT (OpenCV) with RootSIFT; ``peak_threshold`` in COLMAP/VLFeat units (DoG on [0, 1] images)."""
 
-    max_num_features: int = 8192
-    max_image_size: int = 3200  # processing size in pixels (longest side); keypoints stored at full size
-    peak_threshold: float = 0.003  # COLMAP uses 0.02 / 3; lower keeps enough features on dark, low-contrast images
-    edge_threshold: float = 10.0
-    upright: bool = False
-    root_sift: bool = True
+    max_num_features: int = option(8192, "most keypoint locations per image", above=0)
+    max_image_size: int = option(3200, "processing size, longest side (px); keypoints stored at full size", above=0)
+    # COLMAP uses 0.02 / 3; lower keeps enough features on dark, low-contrast images
+    peak_threshold: float = option(0.003, "DoG peak threshold (COLMAP units)", above=0)
+    edge_threshold: float = option(10.0, "DoG edge threshold", above=0)
+    upright: bool = option(False, "no orientation (all keypoints at angle 0)")
+    root_sift: bool = option(True, "RootSIFT descriptors (as COLMAP)")
 
 
 @dataclass
 class PairOptions:
     """Which image pairs are matched: ``auto`` = exhaustive up to ``exhaustive_limit`` images, else retrieval."""
 
-    method: str = "auto"  # auto | exhaustive | sequential | retrieval | pairs-file
-    exhaustive_limit: int = 120
-    sequential_overlap: int = 10
-    loop_closure: bool = True  # sequential: add retrieval neighbours too
-    retrieval_k: int = 25
-    vocab_size: int = 64
-    pairs_file: str = ""
+    method: str = option("auto", "pair selection",
+                         choices=("auto", "exhaustive", "sequential", "retrieval", "pairs-file"))
+    exhaustive_limit: int = option(120, "auto: exhaustive up to this many images", min=2)
+    sequential_overlap: int = option(10, "sequential: neighbours on each side", min=1)
+    loop_closure: bool = option(True, "sequential: add retrieval neighbours too")
+    retrieval_k: int = option(25, "retrieval: nearest images per image", min=1)
+    vocab_size: int = option(64, "retrieval: VLAD vocabulary size", min=2)
+    pairs_file: str = option("", "pairs-file: the file of pairs (one 'name1 name2' per line)")
 
 
 @dataclass
 class MatchOptions:
     """Mutual nearest neighbours with Lowe's ratio test on L2-normalised (Root)SIFT descriptors."""
 
-    ratio: float = 0.8
-    max_distance: float = 0.7
-    cross_check: bool = True
-    matcher: str = "auto"  # auto | brute | flann
-    flann_min_features: int = 20000  # auto: FLANN when both images have more descriptors than this
-    coarse_features: int = 1024  # images with twice as many: first match these largest-scale ones (0: never)
-    coarse_min_inliers: int = 30  # ... whose fundamental matrix needs this many inliers to guide the rest
-    guided_max_error: float = 4.0  # Sampson distance (px) from the epipolar line of a guided match
-    guided_epipole_margin: float = 0.5  # no guiding when an epipole is within the image grown by this
+    ratio: float = option(0.8, "Lowe's ratio of the best to the second-best angle", above=0, max=1)
+    max_distance: float = option(0.7, "largest angle between matched descriptors (radians)", above=0)
+    cross_check: bool = option(True, "keep mutual best matches only")
+    matcher: str = option("auto", "brute force, FLANN, or FLANN above flann_min_features",
+                          choices=("auto", "brute", "flann"))
+    flann_min_features: int = option(20000, "auto: FLANN when both images have more descriptors than this", min=0)
+    coarse_features: int = option(1024, "images with twice as many: match these largest-scale ones first (0: never)",
+                                  min=0)
+    coarse_min_inliers: int = option(30, "... whose fundamental matrix needs this many inliers to guide the rest",
+                                     min=8)
+    guided_max_error: float = option(4.0, "Sampson distance (px) from the epipolar line of a guided match", above=0)
+    guided_epipole_margin: float = option(0.5, "no guiding when an epipole is within the image grown by this", min=0)
 
 
 @dataclass
 class GeometryOptions:
     """Robust two-view geometry with OpenCV USAC; thresholds in pixels of the full-size image."""
 
-    method: str = "magsac"  # magsac | lo-ransac
-    max_error: float = 4.0
-    confidence: float = 0.9999
-    max_iters: int = 10000
-    min_num_inliers: int = 15
-    min_inlier_ratio: float = 0.25
-    min_e_f_inlier_ratio: float = 0.95
-    max_h_inlier_ratio: float = 0.8
-    panoramic_max_angle_deg: float = 1.0  # planar pairs whose baseline/depth is below this angle: pure rotation
-    guided_matching: bool = True  # re-match weakly verified pairs along their epipolar lines
-    guided_below: int = 200  # ... those with fewer inliers than this
-    guided_epipole_margin: float = 0.5  # ... but not when an epipole is within the image grown by this (forward motion)
-    self_calibrate: bool = True  # estimate an untrusted focal from the fundamental matrices
-    self_calibration_sharpness: float = 3.0  # cost at focal ×/÷ 1.5 over the minimum needed to accept
+    method: str = option("magsac", "robust estimator", choices=("magsac", "lo-ransac", "ransac"))
+    max_error: float = option(4.0, "inlier threshold (px)", above=0)
+    confidence: float = option(0.9999, "RANSAC confidence", above=0, max=1)
+    max_iters: int = option(10000, "most RANSAC iterations", min=1)
+    min_num_inliers: int = option(15, "fewest inliers of a verified pair", min=8)
+    min_inlier_ratio: float = option(0.25, "smallest inlier share of a verified pair", min=0, max=1)
+    min_e_f_inlier_ratio: float = option(0.95, "E's inliers over F's to call a pair calibrated", min=0, max=1)
+    max_h_inlier_ratio: float = option(0.8, "H's inliers over F's above which a pair is planar", min=0, max=1)
+    panoramic_max_angle_deg: float = option(1.0, "planar pairs whose baseline/depth is below this angle: pure "
+                                            "rotation", min=0)
+    guided_matching: bool = option(True, "re-match weakly verified pairs along their epipolar lines")
+    guided_below: int = option(200, "... those with fewer inliers than this", min=0)
+    guided_epipole_margin: float = option(0.5, "... but not when an epipole is within the image grown by this "
+                                          "(forward motion)", min=0)
+    self_calibrate: bool = option(True, "estimate an untrusted focal from the fundamental matrices")
+    self_calibration_sharpness: float = option(3.0, "cost at focal ×/÷ 1.5 over the minimum needed to accept",
+                                               above=0)
 
 
 @dataclass
 class SfmOptions:
     """Incremental SfM with our bundle adjustment; thresholds in pixels and degrees."""
 
-    max_reproj_error: float = 4.0
-    min_tri_angle_deg: float = 1.5
-    init_min_inliers: int = 50
-    init_min_tri_angle_deg: float = 4.0
-    init_max_candidates: int = 30
-    abs_pose_max_error: float = 12.0  # PnP RANSAC threshold (pixels), as COLMAP's
-    abs_pose_min_inliers: int = 30
-    abs_pose_min_inlier_ratio: float = 0.25
-    max_register_trials: int = 5  # next-best candidates tried per step
-    max_tries_per_image: int = 2
-    local_ba_images: int = 6
-    global_ba_growth: float = 1.2  # global BA when the model grew by this factor
-    ba_loss_scale: float = 0.3  # Cauchy scale (px): 1 px let inexact matches bias temple rotations by 0.2°
-    ba_max_iterations: int = 50  # global bundle adjustment
-    ba_function_tolerance: float = 1e-4  # global BAs while the model grows stop at this relative decrease
-    final_ba_function_tolerance: float = 1e-6  # ... and the final one at this
-    local_ba_max_iterations: int = 10
-    refine_focal: bool = True
-    refine_extra: bool = True  # distortion parameters
-    refine_principal_point: bool = True  # in the final bundle adjustment only ...
-    max_principal_point_shift: float = 0.05  # ... and kept only if it moved less than this × the image size
-    fix_intrinsics: bool = False
-    min_model_size: int = 3
-    max_models: int = 10
-    max_cluster_size: int = 300  # more images than this: overlapping clusters, in parallel, merged (0: never)
-    cluster_overlap: int = 10    # images each cluster shares with its neighbours
+    max_reproj_error: float = option(4.0, "largest reprojection error of an observation (px)", above=0)
+    min_tri_angle_deg: float = option(1.5, "smallest triangulation angle of a point (degrees)", min=0, max=90)
+    init_min_inliers: int = option(50, "fewest inliers of the initial pair", min=8)
+    init_min_tri_angle_deg: float = option(4.0, "initial pair: median triangulation angle (degrees)", min=0, max=90)
+    init_max_candidates: int = option(30, "initial pairs tried", min=1)
+    abs_pose_max_error: float = option(12.0, "PnP RANSAC threshold (px), as COLMAP's", above=0)
+    abs_pose_min_inliers: int = option(30, "fewest PnP inliers to register an image", min=4)
+    abs_pose_min_inlier_ratio: float = option(0.25, "smallest PnP inlier share", min=0, max=1)
+    max_register_trials: int = option(5, "next-best candidates tried per step", min=1)
+    max_tries_per_image: int = option(2, "registration tries per image while the model does not grow", min=1)
+    local_ba_images: int = option(6, "images in a local bundle adjustment", min=1)
+    global_ba_growth: float = option(1.2, "global BA when the model grew by this factor", above=1)
+    # Cauchy scale: 1 px let inexact matches bias temple rotations by 0.2°
+    ba_loss_scale: float = option(0.3, "Cauchy loss scale of bundle adjustment (px)", above=0)
+    ba_max_iterations: int = option(50, "iterations of a global bundle adjustment", min=1)
+    ba_function_tolerance: float = option(1e-4, "global BAs while the model grows stop at this relative decrease",
+                                          above=0)
+    final_ba_function_tolerance: float = option(1e-6, "... and the final one at this", above=0)
+    local_ba_max_iterations: int = option(10, "iterations of a local bundle adjustment", min=1)
+    refine_focal: bool = option(True, "refine focal lengths")
+    refine_extra: bool = option(True, "refine distortion parameters")
+    refine_principal_point: bool = option(True, "refine the principal point in the final bundle adjustment only ...")
+    max_principal_point_shift: float = option(0.05, "... and keep it only if it moved less than this × the image size",
+                                              min=0)
+    fix_intrinsics: bool = option(False, "keep the intrinsics fixed in bundle adjustment")
+    min_model_size: int = option(3, "fewest images of a model that is kept", min=2)
+    max_models: int = option(10, "most models", min=1)
+    max_cluster_size: int = option(300, "more images than this: overlapping clusters, in parallel, merged (0: never)",
+                                   min=0)
+    cluster_overlap: int = option(10, "images each cluster shares with its neighbours", min=1)
 
 
 @dataclass
 class DenseOptions:
     """Depth maps: multi-view plane sweep (recon.mvs.planesweep) or rectified-pair SGBM (recon.mvs.sgbm)."""
 
-    method: str = "planesweep"   # planesweep | sgbm
-    max_image_size: int = 1600   # undistorted images: longest side in pixels
-    num_sources: int = 4         # source views per reference (sgbm: one rectified pair each)
-    window: int = 7              # planesweep: NCC window (px)
-    pixels_per_depth: float = 1.0
-    max_depths: int = 192
-    min_ncc: float = 0.4
-    slanted_planes: bool = True  # planesweep: also sweep planes parallel to a view's dominant slanted plane
-    block_size: int = 5          # sgbm: matching window (px)
-    all_models: bool = True      # densify every SfM model of 3+ images, not only sparse/0
+    method: str = option("planesweep", "depth map method", choices=("planesweep", "sgbm"))
+    max_image_size: int = option(1600, "undistorted images: longest side (px)", above=0)
+    num_sources: int = option(4, "source views per reference (sgbm: one rectified pair each)", min=1)
+    window: int = option(7, "planesweep: NCC window (px, odd)", min=3)
+    pixels_per_depth: float = option(1.0, "planesweep: depth planes spaced by this disparity (px)", above=0)
+    max_depths: int = option(192, "most depth planes", min=2)
+    min_ncc: float = option(0.4, "planesweep: smallest NCC of a kept depth", min=-1, max=1)
+    slanted_planes: bool = option(True, "planesweep: also sweep planes parallel to a view's dominant slanted plane")
+    block_size: int = option(5, "sgbm: matching window (px, odd)", min=1)
+    all_models: bool = option(True, "densify every SfM model of 3+ images, not only sparse/0")
 
 
 @dataclass
 class FusionOptions:
     """Geometric consistency and fusion (recon.mvs.fusion)."""
 
-    min_consistent: int = 2
-    max_depth_error: float = 0.01
-    max_reproj_error: float = 1.0
-    voxel_size: float = 0.0      # model units; 0 keeps every fused point
-    confident: float = 0.8       # planesweep pixels with this NCC, framed by one other view only, need it only (0: off)
-    min_merge_overlap: float = 0.2  # another model's cloud joins model 0's when this share of it overlaps
-                                    # (and a quarter of that share of model 0 overlaps it)
+    min_consistent: int = option(2, "fewest views agreeing on a fused point", min=1)
+    max_depth_error: float = option(0.01, "relative depth difference of agreeing views", above=0)
+    max_reproj_error: float = option(1.0, "reprojection difference of agreeing views (px)", above=0)
+    voxel_size: float = option(0.0, "model units; 0 keeps every fused point", min=0)
+    confident: float = option(0.8, "planesweep pixels with this NCC, framed by one other view only, need it only "
+                              "(0: off)", min=0, max=1)
+    # another model's cloud joins model 0's when this share of it overlaps (and a quarter of that share of
+    # model 0 overlaps it)
+    min_merge_overlap: float = option(0.2, "share of another model's cloud overlapping model 0's to merge it",
+                                      min=0, max=1)
 
 
 @dataclass
 class MeshOptions:
     """Meshing of the fused cloud (recon.mesh)."""
 
-    method: str = "poisson"      # poisson | tsdf
-    poisson_depth: int = 9
-    trim_distance: float = 2.0   # poisson: drop vertices farther than this many octree cells from the cloud
-    trim_quantile: float = 0.0   # poisson: also drop vertices of the lowest density quantile
-    tsdf_voxel: float = 0.0      # tsdf: voxel size in model units (0: 1/256 of the cloud's extent)
+    method: str = option("poisson", "meshing method", choices=("poisson", "tsdf"))
+    poisson_depth: int = option(9, "poisson: octree depth", min=1, max=16)
+    trim_distance: float = option(2.0, "poisson: drop vertices farther than this many octree cells from the cloud",
+                                  above=0)
+    trim_quantile: float = option(0.0, "poisson: also drop vertices of the lowest density quantile", min=0, max=1)
+    tsdf_voxel: float = option(0.0, "tsdf: voxel size in model units (0: 1/256 of the cloud's extent)", min=0)
 
 
 @dataclass
 class RunOptions:
     """Everything a run needs; one section per stage, as in the preset files."""
 
-    workers: int = 0  # 0 = all cores
-    executor: str = "local"  # local | dask
-    scheduler: str = ""  # dask: tcp://HOST:PORT of a running scheduler; empty starts a LocalCluster
-    check_colmap: bool = False
+    workers: int = option(0, "worker processes (0: all cores)", min=0)
+    executor: str = option("local", "where parallel stages run", choices=("local", "dask"))
+    scheduler: str = option("", "dask: tcp://HOST:PORT of a running scheduler; empty starts a LocalCluster")
+    check_colmap: bool = option(False, "compare the sparse model with pycolmap's on the same images")
     ingest: IngestOptions = field(default_factory=IngestOptions)
     features: FeatureOptions = field(default_factory=FeatureOptions)
     pairs: PairOptions = field(default_factory=PairOptions)
@@ -187,6 +217,76 @@ class RunOptions:
         return dataclasses.asdict(self)
 
 
+def _check_field(value, f: dataclasses.Field, key: str) -> None:
+    default = f.default
+    kind = type(default)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise OptionError(f"option {key}: expected true or false, got {value!r}")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise OptionError(f"option {key}: expected an integer, got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+            raise OptionError(f"option {key}: expected a number, got {value!r}")
+    elif not isinstance(value, kind):
+        raise OptionError(f"option {key}: expected {kind.__name__}, got {value!r}")
+    meta = f.metadata
+    if meta.get("choices") and value not in meta["choices"]:
+        raise OptionError(f"option {key}: {value!r} is not one of {', '.join(meta['choices'])}")
+    if meta.get("min") is not None and value < meta["min"]:
+        raise OptionError(f"option {key}: {value!r} is below the minimum {meta['min']}")
+    if meta.get("above") is not None and value <= meta["above"]:
+        raise OptionError(f"option {key}: {value!r} must be greater than {meta['above']}")
+    if meta.get("max") is not None and value > meta["max"]:
+        raise OptionError(f"option {key}: {value!r} is above the maximum {meta['max']}")
+
+
+def validate(options: RunOptions) -> RunOptions:
+    """Check every option and the rules between options; raises ``OptionError`` naming the first bad one."""
+    from recon.camera import CAMERA_MODELS
+
+    if isinstance(options.ingest.camera_model, str):
+        options.ingest.camera_model = options.ingest.camera_model.upper()
+    for f in dataclasses.fields(options):
+        value = getattr(options, f.name)
+        if dataclasses.is_dataclass(value):
+            for sf in dataclasses.fields(value):
+                _check_field(getattr(value, sf.name), sf, f"{f.name}.{sf.name}")
+        else:
+            _check_field(value, f, f.name)
+    ingest = options.ingest
+    if ingest.camera_params:
+        names = CAMERA_MODELS[ingest.camera_model][1]
+        try:
+            values = [float(v) for v in ingest.camera_params.split(",")]
+        except ValueError:
+            raise OptionError(f"option ingest.camera_params: {ingest.camera_params!r} is not comma-separated "
+                              "numbers") from None
+        if len(values) != len(names):
+            raise OptionError(f"option ingest.camera_params: camera model {ingest.camera_model} takes "
+                              f"{len(names)} parameters ({','.join(names)}), got {len(values)}")
+        for name, value in zip(names, values):
+            if name in ("f", "fx", "fy", "cx", "cy") and not value > 0:
+                raise OptionError(f"option ingest.camera_params: {name} = {value:g} must be positive")
+    if options.scheduler and options.executor != "dask":
+        raise OptionError("option scheduler: needs executor = dask (--executor dask)")
+    pairs = options.pairs
+    if pairs.method == "pairs-file":
+        if not pairs.pairs_file:
+            raise OptionError("option pairs.pairs_file: needed with pairs.method = pairs-file")
+        if not Path(pairs.pairs_file).is_file():
+            raise OptionError(f"option pairs.pairs_file: {pairs.pairs_file}: no such file")
+    dense = options.dense
+    if dense.window % 2 == 0:
+        raise OptionError(f"option dense.window: {dense.window} must be odd")
+    if dense.block_size % 2 == 0:
+        raise OptionError(f"option dense.block_size: {dense.block_size} must be odd")
+    if options.sfm.final_ba_function_tolerance > options.sfm.ba_function_tolerance:
+        raise OptionError("option sfm.final_ba_function_tolerance: must not exceed sfm.ba_function_tolerance")
+    return options
+
+
 def available_presets() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
 
@@ -195,13 +295,13 @@ def _coerce(value: str | object, current: object, key: str):
     """Turn a command-line string into the type of the option it overrides."""
     if not isinstance(value, str) or isinstance(current, str):
         if isinstance(current, bool) and not isinstance(value, bool):
-            raise ReconError(f"option {key}: expected true or false, got {value!r}")
+            raise OptionError(f"option {key}: expected true or false, got {value!r}")
         if isinstance(current, (int, float)) and not isinstance(current, bool) and isinstance(value, bool):
-            raise ReconError(f"option {key}: expected a number, got {value!r}")
+            raise OptionError(f"option {key}: expected a number, got {value!r}")
         if isinstance(current, float) and isinstance(value, int):
             return float(value)
         if isinstance(current, int) and not isinstance(current, bool) and isinstance(value, float):
-            raise ReconError(f"option {key}: expected an integer, got {value!r}")
+            raise OptionError(f"option {key}: expected an integer, got {value!r}")
         return value
     if isinstance(current, bool):
         low = value.strip().lower()
@@ -209,11 +309,11 @@ def _coerce(value: str | object, current: object, key: str):
             return True
         if low in ("0", "false", "no", "off"):
             return False
-        raise ReconError(f"option {key}: expected true or false, got {value!r}")
+        raise OptionError(f"option {key}: expected true or false, got {value!r}")
     try:
         return type(current)(value)
     except ValueError:
-        raise ReconError(f"option {key}: expected {type(current).__name__}, got {value!r}") from None
+        raise OptionError(f"option {key}: expected {type(current).__name__}, got {value!r}") from None
 
 
 def set_option(options: RunOptions, key: str, value) -> None:
@@ -222,12 +322,12 @@ def set_option(options: RunOptions, key: str, value) -> None:
     target = options
     for part in parts[:-1]:
         if not dataclasses.is_dataclass(getattr(target, part, None)):
-            raise ReconError(f"unknown option section {part!r} in {key!r}")
+            raise OptionError(f"unknown option section {part!r} in {key!r}")
         target = getattr(target, part)
     name = parts[-1]
     names = {f.name for f in dataclasses.fields(target)}
     if name not in names or dataclasses.is_dataclass(getattr(target, name)):
-        raise ReconError(f"unknown option {key!r}; known: {', '.join(sorted(names))}")
+        raise OptionError(f"unknown option {key!r}; known: {', '.join(sorted(names))}")
     setattr(target, name, _coerce(value, getattr(target, name), key))
 
 
@@ -243,19 +343,19 @@ def load_options(preset: str = "default", overrides: list[str] | None = None) ->
     """Options of a preset (a name in ``pipelines/`` or a path to a TOML file) plus ``key=value`` overrides."""
     path = Path(preset) if preset.endswith(".toml") else PRESET_DIR / f"{preset}.toml"
     if not path.is_file():
-        raise ReconError(f"preset {preset!r} not found (known: {', '.join(available_presets())})")
+        raise OptionError(f"preset {preset!r} not found (known: {', '.join(available_presets())})")
     try:
         table = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
-        raise ReconError(f"{path}: not valid TOML: {exc}") from None
+        raise OptionError(f"{path}: not valid TOML: {exc}") from None
     options = RunOptions()
     try:
         _apply_table(options, table)
-    except ReconError as exc:
-        raise ReconError(f"{path}: {exc}") from None
+    except OptionError as exc:
+        raise OptionError(f"{path}: {exc}") from None
     for item in overrides or []:
         if "=" not in item:
-            raise ReconError(f"--set {item!r}: expected key=value")
+            raise OptionError(f"--set {item!r}: expected key=value")
         key, value = item.split("=", 1)
         set_option(options, key.strip(), value.strip())
-    return options
+    return validate(options)

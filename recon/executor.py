@@ -48,9 +48,25 @@ _SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_
 
 
 def _init_worker() -> None:
+    import signal
+
     import cv2
 
     cv2.setNumThreads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the driver handles it
+    _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    """Linux: this worker is killed when the driver dies (even by SIGKILL), instead of waiting forever."""
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux
+        pass
 
 
 def _warm_up() -> None:
@@ -114,9 +130,13 @@ class LocalExecutor:
             for _ in range(self.workers):
                 pool.submit(_warm_up)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        """End the pool: after its running units finish, or (``abort``) at once, killing the workers."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            if abort:
+                for process in list(getattr(self._pool, "_processes", {}).values()):  # no public API for it
+                    process.terminate()
+            self._pool.shutdown(wait=not abort, cancel_futures=True)
             self._pool = None
             for key, value in (self._saved_env or {}).items():
                 if value is None:
@@ -213,8 +233,12 @@ class DaskExecutor:
     def start(self) -> None:
         """The cluster is up once the client is (``__init__``)."""
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        """End the client (and the LocalCluster it started); running tasks are cancelled either way."""
+        if self.client is None:
+            return
         self.client.close()
+        self.client = None
         if self._cluster is not None:
             self._cluster.close()
         for key, value in self._saved_env.items():

@@ -30,6 +30,7 @@ def _model(root: Path):
 
 def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 0) -> list[Path]:
     """Write ``fmt`` of workspace ``root`` into folder ``out``; returns the files written."""
+    from recon.io.colmap_model import write_reconstruction
     from recon.io.ply import PointCloud, read_mesh, write_mesh, write_ply
 
     root, out = Path(root), Path(out)
@@ -40,8 +41,7 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
         rec = _model(root)
         tmp = out / ".sparse.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        (rec.write_text if text else rec.write_binary)(str(tmp))
+        write_reconstruction(rec, tmp, text)
         shutil.rmtree(out / "sparse", ignore_errors=True)
         tmp.rename(out / "sparse")
         return sorted((out / "sparse").iterdir())

@@ -3,7 +3,10 @@
 Cameras are grouped by image size and EXIF make/model/focal (one camera for all with
 ``single_camera``). The focal prior is the user's ``camera_params``, else EXIF (trusted), else
 ``default_focal_factor * max(width, height)`` (untrusted, as in COLMAP). Files that cannot be used are
-listed with the reason in ``ingest.json``; the stage fails only when fewer than two are usable.
+listed with the reason in ``ingest.json`` (entries named like images that are not files: folders,
+broken links, link loops); the stage fails only when fewer than two are usable. Exact duplicates (the
+same content hash) are used once, unless ``keep_duplicates``: the first by name stands for the others,
+which are listed under ``duplicates``.
 """
 
 from __future__ import annotations
@@ -35,14 +38,9 @@ def probe(task: ProbeTask) -> dict:
 
 
 def folder_listing(ctx) -> list:
-    """What ingest depends on: each candidate file's relative path, size and modification time."""
-    ws = ctx.workspace
-    root = ws.images_dir
-    out = []
-    for path in scan_images(root, exclude=ws.root):
-        st = path.stat()
-        out.append((path.relative_to(root).as_posix(), st.st_size, st.st_mtime_ns))
-    return out
+    """What ingest depends on: each candidate file's relative path, size and content hash (not its
+    folder or time: a folder moved or copied elsewhere is the same input)."""
+    return [(name, size, digest) for name, (size, _, digest) in sorted(ctx.workspace.image_files().items())]
 
 
 def clear(ws: Workspace) -> None:
@@ -55,16 +53,31 @@ def clear(ws: Workspace) -> None:
 def run(ctx) -> dict:
     ws, opts, log = ctx.workspace, ctx.options.ingest, ctx.log
     root = ws.images_dir
-    paths = scan_images(root, exclude=ws.root)
-    if not paths:
+    scan = scan_images(root, exclude=ws.root)
+    rejected = [{"name": name, "reason": reason} for name, reason in sorted(scan.rejected.items())]
+    for entry in rejected:
+        log.warning(f"[ingest] skipping {entry['name']}: {entry['reason']}")
+    if not scan.paths:
         raise ReconError(f"{root}: no JPEG, PNG or TIFF images found")
+    files = ws.image_files()
+    paths, duplicates, first_of = [], [], {}
+    for path in scan.paths:
+        name = path.relative_to(root).as_posix()
+        digest = files.get(name, [0, 0, name])[2]
+        if digest in first_of and not opts.keep_duplicates and not digest.startswith("unreadable"):
+            duplicates.append({"name": name, "same_as": first_of[digest]})
+            log.warning(f"[ingest] {name} is an exact copy of {first_of[digest]}: used once "
+                        "(ingest.keep_duplicates=true keeps copies)")
+            continue
+        first_of.setdefault(digest, name)
+        paths.append(path)
     tasks = [ProbeTask(str(p), opts.max_image_pixels) for p in paths]
     results = {}
     with ctx.progress(len(tasks), "ingest") as bar:
         for task, result in ctx.executor.map_unordered(probe, tasks):
             results[task.path] = result
             bar.update()
-    used, rejected = [], []
+    used = []
     for path in paths:
         name = path.relative_to(root).as_posix()
         result = results[str(path)]
@@ -74,7 +87,8 @@ def run(ctx) -> dict:
         else:
             used.append((name, result["info"]))
     if len(used) < 2:
-        reasons = "; ".join(f"{r['name']}: {r['reason']}" for r in rejected[:5])
+        reasons = "; ".join([f"{r['name']}: {r['reason']}" for r in rejected[:5]]
+                            + ([f"{len(duplicates)} exact copies of these"] if duplicates else []))
         raise ReconError(
             f"{root}: {len(used)} usable image(s), at least 2 are needed" + (f" ({reasons})" if reasons else "")
         )
@@ -95,6 +109,7 @@ def run(ctx) -> dict:
         "images_dir": str(root),
         "images": images,
         "rejected": rejected,
+        "duplicates": duplicates,
         "cameras": [
             {"camera_id": camera_ids[k], **{kk: vv for kk, vv in c.items() if kk != "params"},
              "params": list(map(float, c["params"]))}
@@ -102,7 +117,8 @@ def run(ctx) -> dict:
         ],
     }
     ws.write_ingest(record)
-    return {"found": len(paths), "used": len(used), "rejected": len(rejected), "cameras": len(cameras)}
+    return {"found": len(scan.paths), "used": len(used), "rejected": len(rejected), "duplicates": len(duplicates),
+            "cameras": len(cameras)}
 
 
 def _camera_key(info: dict, opts) -> tuple:

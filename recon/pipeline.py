@@ -1,10 +1,15 @@
 """The orchestrator: stage order, fingerprints, skip and resume, progress, ``summary.json``.
 
 A stage is ``run(ctx) -> dict`` (counts for the summary) plus ``clear(workspace)`` that removes its
-outputs. A stage's fingerprint hashes its options, the fingerprint of the stage before it and, for
-ingest, the listing of the image folder: a finished stage with an unchanged fingerprint is skipped;
-a changed one is cleared and rerun with everything after it; a stage that was interrupted resumes
-with the same fingerprint from its last finished unit of work (image, pair).
+outputs. A stage's fingerprint hashes its options, the fingerprint and output digest of the stage
+before it and, for ingest, the names, sizes and content hashes of the image files: a finished stage
+with an unchanged fingerprint is skipped once its outputs are verified (``state.json`` holds each
+file's size and hash and each table's row count); a changed one is cleared and rerun with everything
+after it; a stage that was interrupted resumes with the same fingerprint from its last finished unit
+of work (image, pair, view). A finished stage whose outputs were damaged since runs again (resuming
+where it can); when it writes the same outputs as before, the stages after it stay valid.
+
+The whole run holds the workspace's exclusive lock (``Workspace.lock``).
 """
 
 from __future__ import annotations
@@ -19,10 +24,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from recon import ReconError, __version__
-from recon.config import RunOptions
+from pathlib import Path
+
+from recon import Interrupted, OptionError, __version__
+from recon.config import RunOptions, validate
 from recon.executor import LocalExecutor, make_executor, peak_rss_mb, reset_peak_rss
-from recon.workspace import Workspace, now
+from recon.workspace import Workspace, file_hash, now
 
 
 @dataclass
@@ -71,11 +78,12 @@ class Stage:
     run: Callable[[Context], dict]
     clear: Callable[[Workspace], None]
     extra_fingerprint: Callable[[Context], object] | None = None
-    outputs: tuple[str, ...] = ()  # files (workspace-relative) it may write; those it did are recorded
+    outputs: tuple[str, ...] = ()  # workspace-relative files, folders or globs it writes
+    tables: tuple[str, ...] = ()  # database tables it writes
 
 
-def _written(stage: Stage, ws: Workspace) -> list[str]:
-    return [name for name in stage.outputs if (ws.root / name).exists()]
+# outputs verified by size only on a cache hit (hashed when written): the bulk of a dense run
+_SIZE_ONLY = ("dense/images/", "dense/stereo/")
 
 
 def _lazy(module: str, name: str) -> Callable:
@@ -93,20 +101,19 @@ def _stages() -> list[Stage]:
     from recon.features import extract, match, pairs, verify
 
     sfm, mvs = "recon.sfm.stage", "recon.mvs.stage"
-    db = "database.db"
     return [
         Stage("ingest", "ingest", ingest.run, ingest.clear, extra_fingerprint=ingest.folder_listing,
-              outputs=(db, "ingest.json")),
-        Stage("features", "features", extract.run, extract.clear, outputs=(db,)),
+              outputs=("ingest.json",), tables=("cameras", "images")),
+        Stage("features", "features", extract.run, extract.clear, tables=("keypoints", "descriptors")),
         Stage("pairs", "pairs", pairs.run, pairs.clear, extra_fingerprint=pairs.pairs_file_digest,
               outputs=("pairs.txt",)),
-        Stage("matches", "matches", match.run, match.clear, outputs=(db,)),
-        Stage("geometry", "geometry", verify.run, verify.clear, outputs=(db,)),
-        Stage("sfm", "sfm", _lazy(sfm, "run"), _lazy(sfm, "clear"),
-              outputs=("sparse/0/images.bin", "sparse/0/points3D.bin")),
-        Stage("dense", "dense", _lazy(mvs, "run"), _lazy(mvs, "clear"), outputs=("dense/views.json",)),
+        Stage("matches", "matches", match.run, match.clear, tables=("matches",)),
+        Stage("geometry", "geometry", verify.run, verify.clear, tables=("two_view_geometries", "cameras")),
+        Stage("sfm", "sfm", _lazy(sfm, "run"), _lazy(sfm, "clear"), outputs=("sparse",)),
+        Stage("dense", "dense", _lazy(mvs, "run"), _lazy(mvs, "clear"),
+              outputs=("dense/views.json", "dense/images", "dense/stereo")),
         Stage("fusion", "fusion", _lazy(mvs, "run_fusion"), _lazy(mvs, "clear_fusion"),
-              outputs=("dense/fused.ply",)),
+              outputs=("dense/fused.ply", "dense/fused_model*.ply", "dense/parts.json")),
         Stage("mesh", "mesh", mesh.run, mesh.clear, outputs=("mesh/mesh.ply", "mesh/mesh_closed.ply")),
         Stage("export", None, mesh.run_export, mesh.clear_exports, outputs=("mesh/mesh.glb", "mesh/mesh.obj")),
         Stage("report", None, report.run, report.clear, outputs=("report.html",)),
@@ -119,6 +126,8 @@ STAGE_NAMES = [
 
 
 def fingerprint(stage: Stage, ctx: Context, upstream: str) -> str:
+    """A hash of the stage's options, ``upstream`` (the fingerprint and output digest of the stage before
+    it) and its extra inputs: equal fingerprints mean equal inputs."""
     payload = {
         "stage": stage.name,
         "options": dataclasses.asdict(ctx.options.section(stage.section)) if stage.section else None,
@@ -126,6 +135,56 @@ def fingerprint(stage: Stage, ctx: Context, upstream: str) -> str:
         "extra": stage.extra_fingerprint(ctx) if stage.extra_fingerprint else None,
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _output_files(stage: Stage, ws: Workspace) -> list[Path]:
+    found = []
+    for pattern in stage.outputs:
+        for path in sorted(ws.root.glob(pattern)):
+            if path.is_dir():
+                found += sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
+            elif path.is_file():
+                found.append(path)
+    return found
+
+
+def _record_outputs(stage: Stage, ws: Workspace) -> dict:
+    """What a finished stage wrote: size and hash per file, row counts per table, and one digest of all
+    of it (the next stage's fingerprint includes it)."""
+    files = {p.relative_to(ws.root).as_posix(): [p.stat().st_size, file_hash(p)] for p in _output_files(stage, ws)}
+    record = {"files": files}
+    content = {"files": files}
+    if stage.tables:
+        with ws.database(readonly=True) as db:
+            record["tables"] = db.table_counts(stage.tables)
+            content["tables"] = db.table_digest(stage.tables)
+    record["digest"] = hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
+    return record
+
+
+def _damage(stage: Stage, record: dict, ws: Workspace) -> tuple[list[str], list[Path]]:
+    """What no longer is as the finished stage left it: (reasons, damaged files)."""
+    reasons, damaged = [], []
+    for rel, (size, digest) in record.get("files", {}).items():
+        path = ws.root / rel
+        if not path.is_file():
+            reasons.append(f"{rel} is missing")
+            continue
+        actual = path.stat().st_size
+        if actual != size:
+            reasons.append(f"{rel} has {actual} bytes, not the {size} written")
+        elif not rel.startswith(_SIZE_ONLY) and file_hash(path) != digest:
+            reasons.append(f"{rel} was changed or damaged (its content hash differs)")
+        else:
+            continue
+        damaged.append(path)
+    if stage.tables:
+        with ws.database() as db:
+            counts = db.table_counts(stage.tables)
+        for table, expected in record.get("tables", {}).items():
+            if counts.get(table) != expected:
+                reasons.append(f"database table {table} holds {counts[table][0]} rows, not the {expected[0]} written")
+    return reasons, damaged
 
 
 def setup_logging(workspace: Workspace, quiet: bool) -> logging.Logger:
@@ -144,29 +203,60 @@ def setup_logging(workspace: Workspace, quiet: bool) -> logging.Logger:
         console.setFormatter(logging.Formatter("%(message)s"))
         log.addHandler(console)
     log.propagate = False
+    logging.raiseExceptions = False  # a log that cannot be written (full disk) must not hide the real error
     return log
 
 
 def run_pipeline(ctx: Context, until: str | None = None) -> dict:
-    """Run the stages in order up to and including ``until``; returns the summary."""
+    """Run the stages in order up to and including ``until``, holding the workspace's lock; returns the
+    summary."""
     if until is not None and until not in STAGE_NAMES:
-        raise ReconError(f"unknown stage {until!r} (stages: {', '.join(STAGE_NAMES)})")
-    last = STAGE_NAMES.index(until) if until else len(STAGE_NAMES) - 1
+        raise OptionError(f"unknown stage {until!r} (stages: {', '.join(STAGE_NAMES)})")
+    validate(ctx.options)
     ws = ctx.workspace
+    with ws.lock():
+        return _run_locked(ctx, STAGE_NAMES.index(until) if until else len(STAGE_NAMES) - 1)
+
+
+def _run_locked(ctx: Context, last: int) -> dict:
+    ws, log = ctx.workspace, ctx.log
     state = ws.read_state()
+    untrusted = state.pop("_untrusted", False)
+    damaged_db = ws.check_database()
+    if damaged_db:
+        ws.notices.append(damaged_db)
+    summary = ws.read_summary()
+    for notice in ws.notices:
+        log.warning(notice)
+    ws.notices.clear()
     if any(state.get(name, {}).get("status") != "done" for name in STAGE_NAMES[: last + 1]):
         ctx.executor.start()  # a stage will run: the workers start while the driver prepares it
     stages = _stages()
-    summary = ws.read_summary()
+    if untrusted:  # nothing on disk can be vouched for: every stage starts from nothing
+        for stage in stages:
+            stage.clear(ws)
     summary.update({"recon_version": __version__, "workspace": str(ws.root), "options": ctx.options.to_dict()})
     summary.setdefault("stages", {})
     try:
         _run_stages(ctx, stages[: last + 1], state, summary)
+    except BaseException:
+        ctx.executor.close(abort=True)  # an interrupted or failed run does not wait for its workers
+        raise
     finally:
         ctx.executor.close()
-    ws.write_state(state)
-    ws.write_summary(summary)
+        _write_records(ws, state, summary)
     return summary
+
+
+def _write_records(ws: Workspace, state: dict, summary: dict) -> None:
+    """The final state and summary; after a failure (a full disk) the error that stopped the run matters
+    more than these, which were also written as each stage ended."""
+    try:
+        ws.write_state(state)
+        ws.write_summary(summary)
+    except OSError:
+        if sys.exc_info()[0] is None:
+            raise
 
 
 def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -> None:
@@ -175,16 +265,20 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
     for index, stage in enumerate(stages):
         fp = fingerprint(stage, ctx, upstream)
         record = state.get(stage.name)
-        lost = [name for name in (record or {}).get("outputs", []) if not (ws.root / name).exists()]
-        if lost and record["fingerprint"] == fp and record["status"] == "done":
-            log.warning(f"[{stage.name}] {', '.join(lost)} missing: running it again, and the stages after it")
-            record = None
-        if record and record["fingerprint"] == fp and record["status"] == "done":
-            log.info(f"[{stage.name}] up to date (cached)")
-            summary["stages"].setdefault(stage.name, {})["status"] = "cached"
-            upstream = fp
-            continue
-        if record is None or record["fingerprint"] != fp:
+        finished = bool(record and record["fingerprint"] == fp and record["status"] == "done")
+        repair = None
+        if finished:
+            reasons, damaged = _damage(stage, record, ws)
+            if not reasons:
+                log.info(f"[{stage.name}] up to date (cached)")
+                summary["stages"].setdefault(stage.name, {})["status"] = "cached"
+                upstream = f"{fp}:{record['digest']}"
+                continue
+            repair = reasons
+            log.warning(f"[{stage.name}] {'; '.join(reasons[:3])}{' …' if len(reasons) > 3 else ''}: running it "
+                        "again (the stages after it too unless it gives the same outputs)")
+            ws.remove(*damaged)
+        elif record is None or record["fingerprint"] != fp:
             # new inputs or options: this stage and everything after it start again (a stage with no
             # record has written nothing: the state records it before it runs)
             for later in stages[index:]:
@@ -195,23 +289,28 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
         resumed = bool(record and record["fingerprint"] == fp)
         state[stage.name] = {"fingerprint": fp, "status": "running", "started": now()}
         ws.write_state(state)
-        log.info(f"[{stage.name}] {'resuming' if resumed else 'running'}")
+        log.info(f"[{stage.name}] {'repairing' if repair else 'resuming' if resumed else 'running'}")
         ctx.executor.start()  # when the state said every stage was done but options have changed
         reset_peak_rss()
         ctx.executor.worker_peak_mb = 0.0
         started, t0 = now(), time.perf_counter()
         try:
             counts = stage.run(ctx)
-        except BaseException:
-            summary["stages"][stage.name] = {"status": "failed", "started": started, "ended": now()}
-            ws.write_summary(summary)
+        except BaseException as exc:
+            if isinstance(exc, Exception):
+                exc.recon_stage = stage.name  # for the one-line message
+            status = "interrupted" if isinstance(exc, (KeyboardInterrupt, Interrupted)) else "failed"
+            summary["stages"][stage.name] = {"status": status, "started": started, "ended": now(),
+                                             "reason": str(exc) or type(exc).__name__}
             raise
         wall = time.perf_counter() - t0
-        state[stage.name].update(status="done", ended=now(), outputs=_written(stage, ws))
+        outputs = _record_outputs(stage, ws)
+        state[stage.name].update(status="done", ended=now(), **outputs)
         ws.write_state(state)
         summary["stages"][stage.name] = {
             "status": "done",
             "resumed": resumed,
+            "repaired": repair,
             "started": started,
             "ended": now(),
             "wall_s": round(wall, 3),
@@ -222,7 +321,9 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
         }
         ws.write_summary(summary)
         log.info(f"[{stage.name}] done in {wall:.1f} s: " + ", ".join(f"{k}={v}" for k, v in _flat(counts)))
-        upstream = fp
+        if repair and outputs["digest"] == record["digest"]:
+            log.info(f"[{stage.name}] repaired: the same outputs as before, so the stages after it stay valid")
+        upstream = f"{fp}:{outputs['digest']}"
 
 
 def _flat(counts: dict):
@@ -234,11 +335,14 @@ def _flat(counts: dict):
 def workspace_info(ws: Workspace) -> list[dict]:
     """What is in a workspace, per stage, for ``recon info``."""
     ws.require()
-    state, summary = ws.read_state(), ws.read_summary()
+    state, summary = ws.read_state(repair=False), ws.read_summary(repair=False)
+    writing = ws.writer() is not None
     rows = []
     for name in STAGE_NAMES:
         entry = summary.get("stages", {}).get(name, {})
         status = state.get(name, {}).get("status") or entry.get("status") or "not run"
+        if status == "running" and not writing:
+            status = entry.get("status") if entry.get("status") in ("failed", "interrupted") else "interrupted"
         rows.append(
             {
                 "stage": name,

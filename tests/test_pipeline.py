@@ -181,9 +181,9 @@ def test_cli_exit_codes_and_messages(tmp_path):
     assert missing.returncode == 1
     assert missing.stderr.strip().count("\n") == 0 and "not a folder" in missing.stderr
     bad_option = _recon("run", str(SAMPLE), "-o", str(tmp_path / "ws"), "--set", "features.nope=1")
-    assert bad_option.returncode == 1 and "unknown option" in bad_option.stderr
+    assert bad_option.returncode == 2 and "unknown option" in bad_option.stderr
     bad_type = _recon("run", str(SAMPLE), "-o", str(tmp_path / "ws"), "--set", "features.max_num_features=many")
-    assert bad_type.returncode == 1 and "expected int" in bad_type.stderr
+    assert bad_type.returncode == 2 and "expected int" in bad_type.stderr
     not_ws = _recon("info", str(tmp_path))
     assert not_ws.returncode == 1 and "not a recon workspace" in not_ws.stderr
 

@@ -1,8 +1,12 @@
 """Descriptor matching: mutual nearest neighbours with Lowe's ratio test, resumable per pair.
 
-Distances are COLMAP's: the angle (radians) between unit descriptors. ``brute`` computes the
-similarity matrix with one BLAS product per block of rows; ``flann`` uses OpenCV's KD-trees, for
-images with very many features. Pairs of images with many features go coarse to fine: all of image 1
+Distances are COLMAP's: the angle (radians) between unit descriptors. Similarities are exact: the
+uint8 descriptors are multiplied as float32 integers (every product and partial sum is an integer
+below 2^24, so any BLAS kernel, thread count or FMA gives the same sums), then scaled by the inverse
+norms elementwise; identical twins therefore tie and fail the ratio test, as in COLMAP, and results do
+not depend on ``--workers``. ``brute`` computes the similarity matrix with one BLAS product per block
+of rows; ``flann`` uses OpenCV's KD-trees, for images with very many features, and recomputes the
+exact similarities of the neighbours it finds. Pairs of images with many features go coarse to fine: all of image 1
 against the largest scales of image 2, F from those matches, then only the descriptors near each
 other's epipolar lines (``coarse_to_fine_matches``); where no F is trusted, all against all.
 """
@@ -22,9 +26,52 @@ from recon.workspace import Workspace
 _BLOCK = 1024  # rows of the similarity matrix per product (2048: 25 % slower, out of cache)
 
 
-def unit_descriptors(desc: np.ndarray) -> np.ndarray:
-    d = desc.astype(np.float32)
-    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+@dataclass
+class Descriptors:
+    """Descriptors for exact similarities: ``values`` (N, 128) float32 holding the uint8 values, and
+    ``scale`` (N,) float32, the inverse of each row's norm (0 for an all-zero row)."""
+
+    values: np.ndarray
+    scale: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    @property
+    def nbytes(self) -> int:
+        return self.values.nbytes + self.scale.nbytes
+
+    def __getitem__(self, index) -> "Descriptors":
+        return Descriptors(self.values[index], self.scale[index])
+
+    def unit(self) -> np.ndarray:
+        """Unit float32 rows (approximate: for FLANN's search only)."""
+        return self.values * self.scale[:, None]
+
+
+def unit_descriptors(desc: np.ndarray) -> Descriptors:
+    """uint8 (N, 128) descriptors (values up to 255) prepared for ``similarities``."""
+    values = np.ascontiguousarray(desc, np.float32)
+    norm = np.sqrt(np.einsum("ij,ij->i", values.astype(np.float64), values.astype(np.float64)))
+    scale = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0).astype(np.float32)
+    return Descriptors(values, scale)
+
+
+def similarities(d1: Descriptors, d2: Descriptors, d2t: np.ndarray | None = None) -> np.ndarray:
+    """Cosine similarities (len(d1), len(d2)) float32, the same on every machine: the integer dot
+    products are exact, then scaled by column and by row (``d2t``: ``d2.values.T``, contiguous)."""
+    s = d1.values @ (d2.values.T if d2t is None else d2t)
+    s *= d2.scale
+    s *= d1.scale[:, None]
+    return s
+
+
+def _row_similarities(d1: Descriptors, rows: np.ndarray, d2: Descriptors, cols: np.ndarray) -> np.ndarray:
+    """The similarity of each (rows[k], cols[k]) pair, exactly as ``similarities`` computes it."""
+    dot = np.einsum("ij,ij->i", d1.values[rows], d2.values[cols])  # integers below 2^24: exact
+    dot *= d2.scale[cols]
+    dot *= d1.scale[rows]
+    return dot
 
 
 class BestMatches:
@@ -55,19 +102,20 @@ class BestMatches:
         self.best_j[rows] = np.where(better, col_start + j, self.best_j[rows])
         self.best_s[rows] = np.maximum(top, best)
 
-    def add_products(self, d1: np.ndarray, d2: np.ndarray, col_start: int = 0) -> None:
-        """All rows ``d1`` against the columns ``d2`` (unit float32 rows), placed at ``col_start``."""
-        d2t = np.ascontiguousarray(d2.T)
+    def add_products(self, d1: Descriptors, d2: Descriptors, col_start: int = 0) -> None:
+        """All rows ``d1`` against the columns ``d2``, placed at ``col_start``."""
+        d2t = np.ascontiguousarray(d2.values.T)
         for start in range(0, len(d1), _BLOCK):
-            self.add(slice(start, start + _BLOCK), d1[start : start + _BLOCK] @ d2t, col_start)
+            rows = slice(start, start + _BLOCK)
+            self.add(rows, similarities(d1[rows], d2, d2t), col_start)
 
     def matches(self, opts: MatchOptions) -> np.ndarray:
         mutual = self.best_s >= self.col_best_s[self.best_j]
         return match_filter(self.best_j, self.best_s, self.second_s, mutual, opts)
 
 
-def match_brute(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
-    """Matches (k, 2) of indices into d1, d2 (unit float32 rows)."""
+def match_brute(d1: Descriptors, d2: Descriptors, opts: MatchOptions) -> np.ndarray:
+    """Matches (k, 2) of indices into d1, d2."""
     if len(d1) < 2 or len(d2) < 2:
         return np.zeros((0, 2), np.uint32)
     best = BestMatches(len(d1), len(d2))
@@ -75,31 +123,46 @@ def match_brute(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarra
     return best.matches(opts)
 
 
-def match_flann(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
+def match_flann(d1: Descriptors, d2: Descriptors, opts: MatchOptions) -> np.ndarray:
+    """As ``match_brute`` over the two nearest neighbours found by KD-trees (approximate search), whose
+    similarities are then computed exactly: a duplicate of the best neighbour ties with it."""
     if len(d1) < 2 or len(d2) < 2:
         return np.zeros((0, 2), np.uint32)
+    u1, u2 = d1.unit(), d2.unit()
     matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 128})
-    fwd = matcher.knnMatch(d1, d2, k=2)
-    best_j = np.array([f[0].trainIdx for f in fwd])
-    # L2 distance of unit vectors -> cosine similarity
-    best_s = np.array([1 - f[0].distance ** 2 / 2 for f in fwd], np.float32)
-    second_s = np.array([1 - f[1].distance ** 2 / 2 if len(f) > 1 else -1 for f in fwd], np.float32)
+    fwd = matcher.knnMatch(u1, u2, k=2)
+    rows = np.arange(len(d1))
+    first = np.array([f[0].trainIdx for f in fwd])
+    second = np.array([f[1].trainIdx if len(f) > 1 else f[0].trainIdx for f in fwd])
+    s_first = _row_similarities(d1, rows, d2, first)
+    s_second = _row_similarities(d1, rows, d2, second)
+    swap = s_second > s_first  # the search's order is approximate; the exact values decide
+    best_j = np.where(swap, second, first)
+    best_s, second_s = np.maximum(s_first, s_second), np.minimum(s_first, s_second)
+    second_s[second == first] = -1.0
     col_best_i = np.full(len(d2), -1, np.int64)
     if opts.cross_check:
-        for b in matcher.knnMatch(d2, d1, k=1):
+        for b in matcher.knnMatch(u2, u1, k=1):
             if b:
                 col_best_i[b[0].queryIdx] = b[0].trainIdx
-    mutual = col_best_i[best_j] == np.arange(len(best_j))
+    back = col_best_i[best_j]
+    # mutual: the column's nearest row is this row, or one with exactly the same similarity (a twin)
+    mutual = (back == rows) | ((back >= 0) & (_row_similarities(d1, np.maximum(back, 0), d2, best_j) == best_s))
     return match_filter(best_j, best_s, second_s, mutual, opts)
 
 
 def match_filter(best_j, best_s, second_s, mutual, opts: MatchOptions) -> np.ndarray:
-    """Matches (row, best_j) passing the distance, ratio and (with cross_check) mutuality tests."""
+    """Matches (row, best_j) passing the distance, ratio and (with cross_check) mutuality tests.
+
+    ``mutual``: the row is (one of) its column's best. A column that is the mutual best of several rows
+    has a tie (identical twins in image 1): ambiguous, so none of them is kept, as a ratio test the
+    other way would decide."""
     angle1 = np.arccos(np.clip(best_s, -1, 1))
     angle2 = np.arccos(np.clip(second_s, -1, 1))
     keep = (angle1 <= opts.max_distance) & (angle1 < opts.ratio * angle2)
     if opts.cross_check:
-        keep &= mutual
+        columns, counts = np.unique(best_j[mutual], return_counts=True)
+        keep &= mutual & ~np.isin(best_j, columns[counts > 1])
     i = np.nonzero(keep)[0]
     return np.stack([i, best_j[i]], axis=1).astype(np.uint32)
 
@@ -150,10 +213,14 @@ def guided_matches(p1, p2, d1, d2, F, max_error: float, opts: MatchOptions,
         lo, hi = int(lo_all[rows].min()), int(hi_all[rows].max())
         if hi <= lo:
             continue
-        num = lines2[rows] @ u2c[lo:hi].T
+        # the epipolar residual u2ᵀ l2 elementwise, not by a BLAS product: the same on every machine
+        line = lines2[rows]
+        num = line[:, :1] * u2c[None, lo:hi, 0]
+        num += line[:, 1:2] * u2c[None, lo:hi, 1]
+        num += line[:, 2:3]
         np.square(num, out=num)
         num -= col_bound[lo:hi]
-        similarity = d1[rows] @ d2c[lo:hi].T
+        similarity = similarities(d1[rows], d2c[lo:hi])
         # pairs off the line drop below -1, where no candidate lies (arithmetic: 4× faster than a mask)
         similarity -= (num >= row_bound[rows, None]) * np.float32(4)
         best.add(rows, similarity, lo)
@@ -214,8 +281,8 @@ def epipole_inside(F: np.ndarray, size1, size2, margin: float) -> bool:
     return False
 
 
-def match_descriptors(d1: np.ndarray, d2: np.ndarray, opts: MatchOptions) -> np.ndarray:
-    """Matches (k, 2) of unit float32 descriptors, all against all (brute force or FLANN)."""
+def match_descriptors(d1: Descriptors, d2: Descriptors, opts: MatchOptions) -> np.ndarray:
+    """Matches (k, 2), all against all (brute force or FLANN)."""
     use_flann = opts.matcher == "flann" or (
         opts.matcher == "auto" and min(len(d1), len(d2)) > opts.flann_min_features
     )
@@ -245,7 +312,7 @@ def coarse_to_fine_matches(kps1, kps2, d1, d2, sizes, opts: MatchOptions) -> np.
     image 2. Its matches give F (USAC); its best and second-best similarities also stand in the ratio
     test of the guided pass. Without a trustworthy F (too few inliers, or an epipole within the image:
     forward motion, where repeated structure along the lines would be matched) the comparison goes on
-    with the other features of image 2, all against all. ``d1``, ``d2``: unit float32 descriptors."""
+    with the other features of image 2, all against all."""
     best, order = largest_scale_reference(kps2, d1, d2, opts.coarse_features)
     coarse = best.matches(opts)
     if len(coarse) >= opts.coarse_min_inliers:

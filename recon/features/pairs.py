@@ -109,11 +109,7 @@ def select_pairs(names: list[str], descriptors, opts: PairOptions) -> tuple[str,
         return method, sorted(pairs)
     if method == "retrieval":
         return method, retrieval_pairs(descriptors(), opts.retrieval_k, opts.vocab_size)
-    if method == "pairs-file":
-        if not opts.pairs_file:
-            raise ReconError("pairs.method = pairs-file needs pairs.pairs_file = PATH")
-        return method, read_pairs_file(Path(opts.pairs_file), names)
-    raise ReconError(f"unknown pairs.method {opts.method!r} (auto, exhaustive, sequential, retrieval, pairs-file)")
+    return method, read_pairs_file(Path(opts.pairs_file), names)  # pairs-file (recon.config.validate)
 
 
 def pairs_file_digest(ctx) -> str | None:

@@ -315,9 +315,14 @@ def clear(ws: Workspace) -> None:
         return
     with ws.database() as db:
         db.clear_two_view_geometries()
-        if ws.ingest_path.exists():
-            for cam in ws.read_ingest()["cameras"]:
-                db.update_camera(cam["camera_id"], np.array(cam["params"]), cam["prior_focal_length"])
+        _restore_cameras(ws, db)
+
+
+def _restore_cameras(ws: Workspace, db: Database) -> None:
+    """The cameras as ingest wrote them (self-calibration changes untrusted focals)."""
+    if ws.ingest_path.exists():
+        for cam in ws.read_ingest()["cameras"]:
+            db.update_camera(cam["camera_id"], np.array(cam["params"]), cam["prior_focal_length"])
 
 
 def _self_calibrate(ctx, db, images, pairs) -> tuple[list[dict], dict]:
@@ -383,6 +388,8 @@ def run(ctx) -> dict:
         images = db.images()
         pairs = [pair_ids(pid) for pid in sorted(db.matched_pair_ids())]
         done = db.verified_pair_ids()
+        if not done:  # self-calibration starts from ingest's priors, also when resuming a killed run
+            _restore_cameras(ws, db)
         calibration, estimated = ([], {}) if done else _self_calibrate(ctx, db, images, pairs)
         cameras = db.cameras()
         camera_of = {im.image_id: im.camera_id for im in images}

@@ -1,10 +1,34 @@
-"""COLMAP model folders written from known cameras (ground truth, synthetic scenes)."""
+"""COLMAP model folders: verified writes of any model, and models made from known cameras (ground
+truth, synthetic scenes)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
+
+
+def write_reconstruction(rec, folder: Path, text: bool = False) -> None:
+    """Write a pycolmap.Reconstruction into ``folder`` (binary, or text), fsync the files, and read it
+    back: a model that does not read back whole (a full disk or a file-size limit truncates what
+    pycolmap writes without an error) raises ``OSError``."""
+    import pycolmap
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (rec.write_text if text else rec.write_binary)(str(folder))
+    for path in folder.iterdir():
+        with open(path, "rb") as handle:
+            os.fsync(handle.fileno())
+    try:
+        back = pycolmap.Reconstruction(str(folder))
+        same = (back.num_cameras(), back.num_images(), back.num_points3D()) == (
+            rec.num_cameras(), rec.num_images(), rec.num_points3D())
+    except Exception:  # pycolmap raises ValueError/RuntimeError on truncated files
+        same = False
+    if not same:
+        raise OSError(f"{folder}: the model written does not read back whole (a full disk or a file-size limit)")
 
 
 def cameras_to_reconstruction(cameras: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int, int]]):

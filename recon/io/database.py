@@ -78,7 +78,13 @@ def _create_schema(path: Path) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".database.", suffix=".db")
     os.close(fd)
     os.unlink(tmp)
-    pycolmap.Database.open(tmp).close()
+    try:
+        pycolmap.Database.open(tmp).close()
+    except RuntimeError as exc:  # pycolmap says only that SQLite failed: a full disk, a limit, permissions
+        for leftover in (tmp, tmp + "-wal", tmp + "-shm"):
+            if os.path.exists(leftover):
+                os.unlink(leftover)
+        raise OSError(f"{path}: cannot create the database ({exc}); is the disk full or not writable?") from None
     os.replace(tmp, path)
 
 
@@ -97,6 +103,48 @@ class Database:
 
     def close(self) -> None:
         self.conn.close()
+
+    @staticmethod
+    def damage(path: Path) -> str | None:
+        """Why the database file at ``path`` is damaged (SQLite's ``PRAGMA quick_check``), or None. Errors
+        of the machine (I/O, full disk, file-size limit, locks) are raised, not taken for damage."""
+        try:
+            conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30)
+            try:
+                rows = [r[0] for r in conn.execute("PRAGMA quick_check")]
+                tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            finally:
+                conn.close()
+        except sqlite3.DatabaseError as exc:
+            if getattr(exc, "sqlite_errorname", "") in ("SQLITE_CORRUPT", "SQLITE_NOTADB"):
+                return str(exc)
+            raise
+        if rows != ["ok"]:
+            return "; ".join(rows[:3])
+        missing = sorted({"cameras", "images", "keypoints", "descriptors", "matches", "two_view_geometries"} - tables)
+        return f"tables missing: {', '.join(missing)}" if missing else None
+
+    def table_counts(self, tables: tuple[str, ...]) -> dict[str, list[int]]:
+        """Per table: [rows, sum of the ``rows`` column (keypoints, matches, ...) or 0]."""
+        out = {}
+        for table in tables:
+            columns = {r[1] for r in self.conn.execute(f"PRAGMA table_info({table})")}
+            total = "COALESCE(SUM(rows), 0)" if "rows" in columns else "0"
+            out[table] = list(self.conn.execute(f"SELECT COUNT(*), {total} FROM {table}").fetchone())
+        return out
+
+    def table_digest(self, tables: tuple[str, ...]) -> str:
+        """A hash of the contents of ``tables`` (rows in key order)."""
+        import hashlib
+
+        h = hashlib.blake2b(digest_size=16)
+        for table in tables:
+            h.update(table.encode())
+            for row in self.conn.execute(f"SELECT * FROM {table} ORDER BY 1"):
+                for value in row:
+                    h.update(value if isinstance(value, bytes) else repr(value).encode())
+                    h.update(b"\x1f")
+        return h.hexdigest()
 
     def __enter__(self):
         return self

@@ -37,19 +37,71 @@ class ImageInfo:
     exif: dict = field(default_factory=dict)
 
 
-def scan_images(root: Path, exclude: Path | None = None) -> list[Path]:
-    """Image files under ``root`` (recursive, extensions case-insensitive), sorted by relative path."""
+@dataclass
+class FolderScan:
+    """Image files under a folder, sorted by relative path, and the entries named like images that are
+    not usable files, with the reason (relative path → reason)."""
+
+    paths: list[Path]
+    rejected: dict[str, str]
+
+
+def scan_images(root: Path, exclude: Path | None = None) -> FolderScan:
+    """Image files under ``root`` (recursive, extensions case-insensitive; hidden entries skipped).
+
+    Symbolic links are followed, each folder visited once (a link loop ends there). An entry named
+    like an image that is not a regular file (a folder, a broken link, a link loop, a device) is
+    listed in ``rejected``; a folder is searched all the same. Unreadable folders are rejected too.
+    """
+    import errno
+    import os
+    import stat
+
     root = Path(root)
-    excluded = exclude.resolve() if exclude else None
-    found = []
-    for path in root.rglob("*"):
-        if any(part.startswith(".") for part in path.relative_to(root).parts):
-            continue
-        if excluded and (path.resolve() == excluded or excluded in path.resolve().parents):
-            continue
-        if path.suffix.lower() in IMAGE_EXTENSIONS and path.is_file():
-            found.append(path)
-    return sorted(found, key=lambda p: p.relative_to(root).as_posix())
+    excluded = os.path.realpath(exclude) if exclude else None
+    found: list[Path] = []
+    rejected: dict[str, str] = {}
+    seen: set[tuple[int, int]] = set()
+
+    def visit(folder: Path) -> None:
+        try:
+            st = os.stat(folder)
+        except OSError as exc:
+            rejected[folder.relative_to(root).as_posix()] = f"folder cannot be read ({exc.strerror})"
+            return
+        if (st.st_dev, st.st_ino) in seen or (excluded and os.path.realpath(folder) == excluded):
+            return
+        seen.add((st.st_dev, st.st_ino))
+        try:
+            entries = sorted(os.scandir(folder), key=lambda e: e.name)
+        except OSError as exc:
+            rejected[folder.relative_to(root).as_posix() or "."] = f"folder cannot be read ({exc.strerror})"
+            return
+        for entry in entries:
+            if entry.name.startswith("."):
+                continue
+            path = folder / entry.name
+            name = path.relative_to(root).as_posix()
+            looks_like_image = Path(entry.name).suffix.lower() in IMAGE_EXTENSIONS
+            try:
+                mode = os.stat(path).st_mode
+            except OSError as exc:
+                if looks_like_image or entry.is_symlink():
+                    rejected[name] = ("symbolic link loop" if exc.errno == errno.ELOOP else
+                                      "broken symbolic link" if entry.is_symlink() else f"cannot be read ({exc.strerror})")
+                continue
+            if stat.S_ISDIR(mode):
+                if looks_like_image:
+                    rejected[name] = "a folder, not an image file (searched as a folder)"
+                visit(path)
+            elif looks_like_image:
+                if stat.S_ISREG(mode):
+                    found.append(path)
+                else:
+                    rejected[name] = "not a regular file"
+
+    visit(root)
+    return FolderScan(sorted(found, key=lambda p: p.relative_to(root).as_posix()), rejected)
 
 
 def _rational(value) -> float | None:

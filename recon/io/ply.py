@@ -49,7 +49,41 @@ def write_ply(path: Path, cloud: PointCloud) -> None:
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property {ply_type[t]} {name}" for name, t in fields]
     header += ["end_header", ""]
-    write_bytes(Path(path), "\n".join(header).encode() + rows.tobytes())
+    write_bytes(Path(path), "\n".join(header).encode() + rows.tobytes(),
+                check=lambda tmp: _check_ply(tmp, {"vertex": n}, n * rows.dtype.itemsize))
+
+
+def ply_header(path: Path) -> tuple[dict[str, int], int]:
+    """Element counts of a PLY file's header and the header's length in bytes."""
+    with open(path, "rb") as handle:
+        head = handle.read(1 << 16)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        raise ReconError(f"{path}: not a PLY file (no header)")
+    counts = {}
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == "element":
+            counts[parts[1]] = int(parts[2])
+    return counts, end + len(b"end_header\n")
+
+
+def _check_ply(path: Path, counts: dict[str, int], body_bytes: int | None = None) -> None:
+    """Refuse a written PLY whose header does not give ``counts`` or whose size is not the header and
+    ``body_bytes`` (a short write)."""
+    found, header_bytes = ply_header(path)
+    if any(found.get(k) != v for k, v in counts.items()):
+        raise OSError(f"{path}: the PLY written reads back as {found}, not {counts}")
+    if body_bytes is not None and Path(path).stat().st_size != header_bytes + body_bytes:
+        raise OSError(f"{path}: the PLY written is {Path(path).stat().st_size} bytes, not "
+                      f"{header_bytes + body_bytes}")
+
+
+def _check_glb(path: Path) -> None:
+    with open(path, "rb") as handle:
+        head = handle.read(12)
+    if len(head) < 12 or head[:4] != b"glTF" or int.from_bytes(head[8:12], "little") != Path(path).stat().st_size:
+        raise OSError(f"{path}: the GLB written does not read back whole")
 
 
 def read_point_cloud(path: Path, mesh_samples: int = 0) -> PointCloud:
@@ -104,4 +138,6 @@ def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.n
     if suffix not in ("ply", "obj", "glb"):
         raise ReconError(f"{path}: mesh format .{suffix} not supported (ply, obj, glb)")
     data = mesh.export(file_type=suffix)
-    write_bytes(Path(path), data.encode() if isinstance(data, str) else data)
+    check = {"ply": lambda tmp: _check_ply(tmp, {"vertex": len(vertices), "face": len(faces)}),
+             "glb": _check_glb, "obj": None}[suffix]
+    write_bytes(Path(path), data.encode() if isinstance(data, str) else data, check=check)

@@ -187,7 +187,7 @@ def run(ctx) -> dict:
         extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
         vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core,
                                                 opts.trim_distance * 1.1 * extent / 2**opts.poisson_depth)
-    elif opts.method == "tsdf":
+    else:  # tsdf
         from recon.mvs.stage import load_depth_views
 
         _, views, _ = load_depth_views(ws)
@@ -195,8 +195,6 @@ def run(ctx) -> dict:
         cloud = read_point_cloud(ws.root / "dense" / "fused.ply")
         extent = float(np.linalg.norm(np.percentile(cloud.points, 99, 0) - np.percentile(cloud.points, 1, 0)))
         vertices, faces, colors = tsdf_mesh(views, opts.tsdf_voxel or extent / 256, float(np.percentile(finite, 99.5)))
-    else:
-        raise ReconError(f"mesh.method {opts.method!r}: choose poisson or tsdf")
     if len(faces) == 0:
         raise ReconError(f"{opts.method} meshing returned an empty mesh")
     write_mesh(mesh_dir(ws) / "mesh.ply", vertices, faces, colors)

@@ -50,9 +50,6 @@ def _confidence_path(ws, name: str) -> Path:
     return dense_dir(ws) / "stereo" / "confidence" / f"{name}.ncc.bin"
 
 
-METHODS = ("planesweep", "sgbm")
-
-
 def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray, str]:
     """One reference view's depth map, in a worker: reads its images, runs SGBM or the plane sweep
     (also for an sgbm view that has no source close enough); returns (depth, confidence, method)."""
@@ -108,8 +105,6 @@ def run(ctx) -> dict:
     from recon.mvs.views import scene_planes, select_sources, slanted_planes
 
     ws, opts = ctx.workspace, ctx.options.dense
-    if opts.method not in METHODS:
-        raise ReconError(f"dense.method {opts.method!r}: one of {', '.join(METHODS)}")
     image_dir = dense_dir(ws) / "images"
     models = _model_views(ws, opts, ctx.log)
     cluster = _part_of(ws)

@@ -51,6 +51,7 @@ class SfmResult:
     tracks: Tracks
     unregistered: dict[int, str]  # image index -> reason
     parts: list[list[int]] = field(default_factory=list)  # cluster-split runs: the view-graph parts (no overlap)
+    failure: str = ""  # without models: why none was built
 
 
 class IncrementalMapper:
@@ -75,6 +76,7 @@ class IncrementalMapper:
                            for m in data.camera_models]
         self.fixed_maps = [param_map(m, set()) for m in data.camera_models]
         self.failures: dict[int, str] = {}
+        self.init_failure = ""  # why the last search found no initial pair
 
     # --- helpers --------------------------------------------------------------------------------
     def _normalised(self, model: Model, image: int, kp_idx: np.ndarray) -> np.ndarray:
@@ -209,7 +211,29 @@ class IncrementalMapper:
             scored = [(n * min(1.0, angle / 10.0), pair) for angle, n, pair in evaluated if angle >= min_angle]
             if scored:
                 return max(scored, key=lambda x: x[0])[1]
+        self.init_failure = self._no_initial_pair_reason(excluded, candidates, evaluated)
         return None
+
+    def _no_initial_pair_reason(self, excluded: set[int], candidates: list, evaluated: list) -> str:
+        """Why no initial pair was found among the images not in ``excluded``, for the user."""
+        remaining = self.n_images - len(excluded)
+        pairs = [(k, g) for k, g in self.data.geometries.items()
+                 if k[0] not in excluded and k[1] not in excluded and len(g.inliers)]
+        if pairs:
+            shifts = [float(np.median(np.linalg.norm(self.data.keypoints[i][g.inliers[:, 0]]
+                                                     - self.data.keypoints[j][g.inliers[:, 1]], axis=1)))
+                      for (i, j), g in pairs]
+            if max(shifts) < 1.0:
+                return (f"no initial pair: all {remaining} images are copies of one photo (matched features move "
+                        f"by {max(shifts):.2f} px at most)")
+        if evaluated:
+            return (f"no initial pair: triangulation angles below 1° (the largest median angle of "
+                    f"{len(evaluated)} pairs is {max(a for a, _, _ in evaluated):.2f}°): the cameras barely move")
+        if candidates:
+            return f"no initial pair: no relative pose could be estimated for the {len(candidates)} best pairs"
+        most = max((len(g.inliers) for _, g in pairs), default=0)
+        return (f"no initial pair: no pair of the {remaining} images has the {self.opt.init_min_inliers} verified "
+                f"inliers an initial pair needs (most: {most})")
 
     # --- registration ---------------------------------------------------------------------------
     def _next_images(self, model: Model, excluded: set[int]) -> list[tuple[float, int, int]]:
@@ -397,6 +421,10 @@ class IncrementalMapper:
                 models.append(model)
             used |= set(model.R)
         models.sort(key=lambda m: len(m.R), reverse=True)
+        failure = ""
+        if not models:
+            failure = self.init_failure or (f"no model reached sfm.min_model_size = {self.opt.min_model_size} "
+                                            "images")
         registered = set().union(*[set(m.R) for m in models]) if models else set()
         reasons = {}
         for i in range(self.n_images):
@@ -404,7 +432,7 @@ class IncrementalMapper:
                 has_pair = any(i in k and len(g.inliers) for k, g in self.data.geometries.items())
                 reasons[i] = self.failures.get(i) or ("no verified image pair" if not has_pair
                                                       else "its matches connect to no reconstructed model")
-        return SfmResult(models, self.tracks, reasons)
+        return SfmResult(models, self.tracks, reasons, failure=failure)
 
     def _reconstruct(self, used: set[int]) -> Model | None:
         init = self._initial_pair(used)

@@ -11,7 +11,9 @@ import shutil
 import numpy as np
 
 from recon.camera.projection import from_unified, to_unified
-from recon.io.atomic import write_json
+from recon import ReconError
+from recon.io.atomic import fsync_folder, write_json
+from recon.io.colmap_model import write_reconstruction
 from recon.sfm.clusters import clustered_sfm
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 from recon.workspace import Workspace
@@ -105,9 +107,7 @@ def run(ctx) -> dict:
             rec.extract_colors_for_all_images(str(ws.images_dir))
         except Exception as exc:  # colours are cosmetic; a failure must not lose the model
             ctx.log.warning(f"[sfm] colours not extracted: {exc}")
-        out = tmp / str(n)
-        out.mkdir(parents=True)
-        rec.write_binary(str(out))
+        write_reconstruction(rec, tmp / str(n))
         track_lengths = [int(model.active[p].sum()) for p in model.points]
         stats.append({
             "model": n,
@@ -122,12 +122,14 @@ def run(ctx) -> dict:
         })
     if result.parts and tmp.exists():  # for the dense stage's per-cluster fusion (recon.mvs.stage)
         write_json(tmp / "clusters.json", {"model": 0, "clusters": [[images[i].name for i in p] for p in result.parts]})
-    shutil.rmtree(sparse, ignore_errors=True)
-    if tmp.exists():
-        tmp.rename(sparse)
     unregistered = {images[i].name: reason for i, reason in result.unregistered.items()}
     for name, reason in unregistered.items():
         ctx.log.warning(f"[sfm] {name} not registered: {reason}")
+    if not result.models:
+        raise ReconError(f"sfm built no model: {result.failure or 'no image could be registered'}")
+    shutil.rmtree(sparse, ignore_errors=True)
+    tmp.rename(sparse)
+    fsync_folder(ws.root)
     return {
         "models": len(result.models),
         "registered": stats[0]["registered_images"] if stats else 0,

@@ -11,7 +11,7 @@ from recon.features import pairs as pairs_mod
 from recon.features.extract import quantise_descriptors, sift_features
 from recon.features.match import (
     BestMatches, coarse_to_fine_matches, epipole_inside, guided_matches, match_brute, match_descriptors,
-    unit_descriptors,
+    similarities, unit_descriptors,
 )
 from recon.features.verify import (
     CALIBRATED, PANORAMIC, PLANAR, UNCALIBRATED, connected_component_sizes, max_iterations, self_calibrate_focal,
@@ -120,6 +120,50 @@ def test_ratio_test_rejects_ambiguous_matches():
     q = lambda d: np.minimum(255, np.round(d / np.linalg.norm(d, axis=1, keepdims=True) * 512)).astype(np.uint8)
     u = lambda d: unit_descriptors(q(d))
     assert len(match_descriptors(u(d1), u(d2), MatchOptions())) == 0
+
+
+_DUPLICATES_SCRIPT = """
+import hashlib, sys
+import numpy as np
+from recon.config import MatchOptions
+from recon.features.match import match_descriptors, unit_descriptors
+rng = np.random.default_rng(2)
+d = rng.random((300, 128))
+q = np.minimum(255, np.round(d / np.linalg.norm(d, axis=1, keepdims=True) * 512)).astype(np.uint8)
+twins = len(match_descriptors(unit_descriptors(q), unit_descriptors(np.concatenate([q, q])), MatchOptions()))
+noisy = np.clip(q.astype(int) + rng.integers(-3, 4, q.shape), 0, 255).astype(np.uint8)[rng.permutation(300)]
+found = match_descriptors(unit_descriptors(q), unit_descriptors(noisy), MatchOptions(matcher=sys.argv[1]))
+print(twins, len(found), hashlib.sha256(found.tobytes()).hexdigest())
+"""
+
+
+@pytest.mark.parametrize("matcher", ["brute", "flann"])
+def test_matching_is_exact_whatever_the_blas_thread_count(matcher):
+    """Exact duplicates tie and are rejected, and the matches are bit-identical with 1 and 2 BLAS threads
+    (a fresh interpreter each: the thread count is fixed when BLAS loads)."""
+    import os
+    import subprocess
+    import sys
+
+    outputs = set()
+    for threads in ("1", "2"):
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads)
+        result = subprocess.run([sys.executable, "-c", _DUPLICATES_SCRIPT, matcher], env=env, capture_output=True,
+                                text=True, check=True)
+        twins, found, digest = result.stdout.split()
+        assert twins == "0", f"{twins} matches among identical twins with {threads} BLAS thread(s)"
+        assert int(found) > 250
+        outputs.add(digest)
+    assert len(outputs) == 1
+
+
+def test_flann_rejects_identical_twins():
+    rng = np.random.default_rng(4)
+    d = rng.random((200, 128))
+    q = np.minimum(255, np.round(d / np.linalg.norm(d, axis=1, keepdims=True) * 512)).astype(np.uint8)
+    twins = np.concatenate([q, q])
+    assert len(match_descriptors(unit_descriptors(q), unit_descriptors(twins), MatchOptions(matcher="flann"))) == 0
+    assert len(match_descriptors(unit_descriptors(twins), unit_descriptors(q), MatchOptions(matcher="flann"))) == 0
 
 
 def synthetic_pair(kind: str, n=400, seed=0, noise=0.3):
@@ -312,7 +356,7 @@ def _dense_guided(p1, p2, d1, d2, F, max_error, opts):
     h1, h2 = np.c_[p1, np.ones(len(p1))], np.c_[p2, np.ones(len(p2))]
     l2, l1 = h1 @ F.T, h2 @ F
     sampson2 = (l2 @ h2.T) ** 2 / (l2[:, :1] ** 2 + l2[:, 1:2] ** 2 + (l1[:, 0] ** 2 + l1[:, 1] ** 2)[None])
-    s = d1 @ d2.T
+    s = similarities(d1, d2)
     s[sampson2 >= max_error**2] = -1
     best = BestMatches(len(d1), len(d2))
     best.add(slice(None), s)
