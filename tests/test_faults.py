@@ -53,8 +53,9 @@ def database_digest(ws: Path) -> str:
     return h.hexdigest()
 
 
-def results(ws: Path) -> dict:
-    """What a user gets: poses of sparse/0 by name, the number of points, fused points, mesh faces."""
+def results(ws: Path, dense: bool) -> dict:
+    """What a user gets: poses of sparse/0 by name, the number of points and (``dense``) fused points and
+    mesh faces."""
     import pycolmap
 
     from recon.io.ply import ply_header
@@ -62,17 +63,23 @@ def results(ws: Path) -> dict:
     rec = pycolmap.Reconstruction(str(ws / "sparse" / "0"))
     poses = {im.name: np.r_[im.cam_from_world().rotation.quat, im.cam_from_world().translation]
              for im in rec.images.values()}
-    return {"poses": poses, "points": rec.num_points3D(),
-            "fused": ply_header(ws / "dense" / "fused.ply")[0]["vertex"],
-            "faces": ply_header(ws / "mesh" / "mesh.ply")[0]["face"]}
+    out = {"poses": poses, "points": rec.num_points3D()}
+    if dense:
+        out.update(fused=ply_header(ws / "dense" / "fused.ply")[0]["vertex"],
+                   faces=ply_header(ws / "mesh" / "mesh.ply")[0]["face"])
+    return out
 
 
-def assert_same_results(ws: Path, reference: Path) -> None:
-    got, want = results(ws), results(reference)
+def assert_same_results(ws: Path, reference: Path, dense: bool = True) -> None:
+    got, want = results(ws, dense), results(reference, dense)
     assert sorted(got["poses"]) == sorted(want["poses"])
     for name, pose in want["poses"].items():
         np.testing.assert_allclose(got["poses"][name], pose, atol=1e-9, err_msg=name)
-    assert (got["points"], got["fused"], got["faces"]) == (want["points"], want["fused"], want["faces"])
+    assert got["points"] == want["points"]
+    if dense:
+        assert got["fused"] == want["fused"]
+        # Open3D's multi-threaded Poisson: the same surface, not always the same triangles
+        assert abs(got["faces"] - want["faces"]) <= 0.01 * want["faces"], (got["faces"], want["faces"])
 
 
 def state(ws: Path) -> dict:
@@ -175,7 +182,7 @@ def test_sigkill_anywhere_resumes_to_the_same_result(images, reference, tmp_path
 
 def test_sigterm_exits_130_and_keeps_the_work(images, tmp_path):
     ws = tmp_path / "ws"
-    proc = subprocess.Popen([sys.executable, "-m", "recon", "run", str(images), "-o", str(ws), *SMALL],
+    proc = subprocess.Popen([sys.executable, "-m", "recon", "sfm", str(images), "-o", str(ws), *SMALL],
                             cwd=ROOT, stderr=subprocess.PIPE, text=True)
     while proc.poll() is None:
         try:
@@ -188,8 +195,8 @@ def test_sigterm_exits_130_and_keeps_the_work(images, tmp_path):
     assert proc.wait() == 130, proc.stderr.read()
     assert "stopped by SIGTERM" in proc.stderr.read()
     assert state(ws)["geometry"]["status"] == "done" and state(ws)["sfm"]["status"] == "running"
-    assert run(images, ws).returncode == 0
-    assert statuses(ws)["geometry"] == "cached"
+    assert recon("sfm", images, "-o", ws, *SMALL).returncode == 0
+    assert statuses(ws)["geometry"] == "cached" and statuses(ws)["sfm"] == "done"
 
 
 @pytest.mark.parametrize("stage, remove", [("sfm", "sparse"), ("fusion", "dense/fused.ply")])
@@ -245,10 +252,12 @@ def test_damaged_files_are_found_and_repaired(images, reference, tmp_path):
     result = run(images, ws, "--until", "pairs")
     assert result.returncode == 0 and list(ws.glob("summary.json.corrupt-*"))
     (ws / "state.json").write_text('{"ingest": ')
-    result = run(images, ws)
+    result = run(images, ws, "--until", "sfm")
     assert result.returncode == 0, result.stderr
     assert list(ws.glob("state.json.corrupt-*")) and set(statuses(ws).values()) == {"done"}
-    assert_same_results(ws, reference)
+    assert not (ws / "dense").exists()  # cleared: nothing after sfm is vouched for any more
+    assert_same_results(ws, reference, dense=False)
+    assert database_digest(ws) == database_digest(reference)
 
 
 def test_a_moved_image_folder_is_re_pointed_when_its_files_are_the_same(images, reference, tmp_path):

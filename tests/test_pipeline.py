@@ -50,12 +50,13 @@ def test_rerun_skips_finished_stages(tmp_path):
                   "report"):
         assert first[stage]["status"] == "done"
         assert second[stage]["status"] == "cached"
-    # an output deleted by hand: its stage runs again, and the ones after it
+    # an output deleted by hand: its stage runs again; it writes the same cloud, so the stages after it
+    # stay valid (tests/test_faults.py: damaged outputs)
     (tmp_path / "ws" / "dense" / "fused.ply").unlink()
     run_recon(imgs, tmp_path / "ws", workers=1, until=None, overrides=small)
     third = summary(tmp_path / "ws")
-    assert [third[s]["status"] for s in ("sfm", "dense")] == ["cached"] * 2
-    assert [third[s]["status"] for s in ("fusion", "mesh", "export", "report")] == ["done"] * 4
+    assert [third[s]["status"] for s in ("sfm", "dense", "mesh", "export", "report")] == ["cached"] * 5
+    assert third["fusion"]["status"] == "done" and third["fusion"]["repaired"] == ["dense/fused.ply is missing"]
     assert (tmp_path / "ws" / "dense" / "fused.ply").exists()
 
 
