@@ -7,12 +7,11 @@ FROM python:3.11-slim-bookworm AS build
 WORKDIR /src
 COPY pyproject.toml constraints.txt README.md ./
 COPY recon ./recon
-COPY pipelines ./pipelines
 RUN python -m venv /opt/recon \
  && /opt/recon/bin/pip install --no-cache-dir --upgrade pip==24.3.1 \
  && /opt/recon/bin/pip install --no-cache-dir -c constraints.txt .
 
-# Stage 2: the runtime: the virtual environment, the presets, the system libraries open3d and VTK
+# Stage 2: the runtime: the virtual environment (the presets are package data), the system libraries open3d and VTK
 # load (libusb, Mesa EGL/GL for offscreen rendering), and a non-root user.
 FROM python:3.11-slim-bookworm
 RUN apt-get update \
@@ -20,10 +19,8 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --create-home --uid 1000 recon
 COPY --from=build /opt/recon /opt/recon
-COPY pipelines /opt/recon/pipelines
 COPY docker/dask.yaml /etc/dask/dask.yaml
 ENV PATH=/opt/recon/bin:$PATH \
-    RECON_PRESETS=/opt/recon/pipelines \
     VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow \
     PYTHONUNBUFFERED=1
 USER recon

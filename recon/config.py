@@ -1,4 +1,5 @@
-"""Options of every stage, presets from ``pipelines/*.toml`` and ``--set section.key=value`` overrides.
+"""Options of every stage, presets (``recon/pipelines/*.toml``, package data) and ``--set section.key=value``
+overrides.
 
 Every option is a dataclass field declared with ``option(default, help, ...)``: its type is the
 default's, and ``choices``, ``min`` (inclusive), ``above`` (exclusive) and ``max`` bound it. ``validate``
@@ -9,6 +10,7 @@ bad value is an ``OptionError`` (exit 2) naming the option.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -16,8 +18,8 @@ from pathlib import Path
 
 from recon import OptionError
 
-# The repository's pipelines/ (editable install), or $RECON_PRESETS (the Docker image sets it).
-PRESET_DIR = Path(os.environ.get("RECON_PRESETS") or Path(__file__).resolve().parent.parent / "pipelines")
+# The presets shipped in the package (any install: editable, wheel, Docker), or $RECON_PRESETS.
+PRESET_DIR = Path(os.environ.get("RECON_PRESETS") or str(importlib.resources.files("recon") / "pipelines"))
 
 
 def option(default, help: str, *, choices: tuple | None = None, min: float | None = None,
@@ -340,7 +342,7 @@ def _apply_table(options: RunOptions, table: dict, prefix: str = "") -> None:
 
 
 def load_options(preset: str = "default", overrides: list[str] | None = None) -> RunOptions:
-    """Options of a preset (a name in ``pipelines/`` or a path to a TOML file) plus ``key=value`` overrides."""
+    """Options of a preset (a name in ``PRESET_DIR`` or a path to a TOML file) plus ``key=value`` overrides."""
     path = Path(preset) if preset.endswith(".toml") else PRESET_DIR / f"{preset}.toml"
     if not path.is_file():
         raise OptionError(f"preset {preset!r} not found (known: {', '.join(available_presets())})")

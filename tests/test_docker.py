@@ -60,7 +60,7 @@ def test_the_image_dask_config_keeps_worker_arrays_on_the_heap():
 
 def test_the_image_entry_point_runs_with_its_presets_directory(tmp_path):
     presets = tmp_path / "presets"
-    shutil.copytree(ROOT / "pipelines", presets)
+    shutil.copytree(ROOT / "recon" / "pipelines", presets)
     env = {**os.environ, "RECON_PRESETS": str(presets)}
     code = ("import sys; from recon.cli import main; from recon.config import available_presets; "
             "print(available_presets()); sys.exit(main(['--version']))")
