@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from datasets.loaders import shared_datasets_dir  # noqa: E402
+from recon.synthetic.datasets import shared_datasets_dir  # noqa: E402
 
 TEMPLE_BOX = (np.array([-0.073568, 0.021728, -0.012445]), np.array([0.028855, 0.181892, 0.062736]))
 
@@ -134,7 +134,7 @@ def real(name: str, root: Path, tmp: Path, overrides=()) -> None:
 
 
 def synthetic(name: str, tmp: Path, overrides=()) -> None:
-    from datasets.synthetic import write_scene
+    from recon.synthetic.scenes import write_scene
 
     scene = write_scene(name, tmp / f"synthetic_{name}")
     t0 = time.perf_counter()
@@ -155,7 +155,7 @@ def true_pose_model(scene: Path, ws_dir: Path):
     verified matches (the dense stage needs sparse points for its sources and depth ranges)."""
     import pycolmap
 
-    from datasets.synthetic import load_views
+    from recon.synthetic.scenes import load_views
     from recon.io.database import Database
 
     ws, _ = run_stages(scene / "images", ws_dir, "geometry")
@@ -199,7 +199,7 @@ def depth_shares(ws, scene: Path) -> dict[str, float]:
     true camera by the Sim(3) of our camera centres onto the true ones, so it holds for our SfM poses."""
     import cv2
 
-    from datasets.synthetic import load_views
+    from recon.synthetic.scenes import load_views
     from recon.geometry import umeyama
     from recon.io.maps import read_pfm
     from recon.mvs.fusion import backproject

@@ -5,7 +5,7 @@
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
 executor and worker count, and the speed-up over one local worker; then the cluster-split SfM
-against the unsplit mapper on a synthetic N-image street sequence (``datasets/synthetic_tracks.py``):
+against the unsplit mapper on a synthetic N-image street sequence (``recon/synthetic/tracks.py``):
 wall time, images registered and pose accuracy against the true cameras. One local worker runs in-process
 and is held to one thread here (OpenCV would otherwise use every core), so the ratio is one core
 against two. Each configuration runs in a fresh Python process from a fresh workspace; the sparse
@@ -52,7 +52,7 @@ def sequence_sfm(n_images: int, cluster_size: int, workers: int = 2) -> None:
     """Cluster-split SfM against the unsplit mapper, same synthetic input, same process."""
     import time
 
-    from datasets.synthetic_tracks import sequence_input
+    from recon.synthetic.tracks import sequence_input
     from recon.config import SfmOptions
     from recon.eval.poses import evaluate_poses
     from recon.executor import LocalExecutor

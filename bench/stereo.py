@@ -19,7 +19,7 @@ import cv2
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from datasets.loaders import shared_datasets_dir  # noqa: E402
+from recon.synthetic.datasets import shared_datasets_dir  # noqa: E402
 from recon.eval.stereo import evaluate_disparity  # noqa: E402
 from recon.io.maps import read_disparity  # noqa: E402
 from recon.stereo.disparity import DisparityOptions, compute_disparity, plain_sgbm  # noqa: E402

@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import logging
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from recon.synthetic.datasets import shared_datasets_dir
 
-from datasets.loaders import shared_datasets_dir  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 SAMPLE = ROOT / "datasets" / "temple_sparse_ring"
 
@@ -77,7 +75,7 @@ def copy_images(src: Path, dst: Path, names=None) -> Path:
 @pytest.fixture(scope="session")
 def synthetic_scene(tmp_path_factory):
     """Synthetic scenes rendered once per session: ``synthetic_scene(name, n_views)`` → its folder."""
-    from datasets.synthetic import write_scene
+    from recon.synthetic.scenes import write_scene
 
     cache = {}
 

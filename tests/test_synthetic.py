@@ -7,7 +7,7 @@ import json
 import cv2
 import numpy as np
 
-from datasets.synthetic import load_views
+from recon.synthetic.scenes import load_views
 from recon.io.maps import read_pfm
 from tests.conftest import run_recon
 
@@ -97,3 +97,34 @@ def test_colmap_triangulation_with_gt_poses_lies_on_the_mesh(synthetic_scene, tm
     extent = json.loads((scene / "scene.json").read_text())["extent_m"]
     assert np.median(distance) < 1e-3 * extent
     assert np.mean(distance < 5e-3 * extent) > 0.95
+
+
+def test_recon_synth_writes_the_texture_scene_with_its_hard_surfaces(tmp_path):
+    """``recon synth``: N views spread along the path, the seed recorded; the texture scene has a block of
+    one colour (no texture to match) beside a wall whose bricks repeat every 0.2 m."""
+    import subprocess
+    import sys
+
+    from recon.synthetic.scenes import REPEATED_WALL, TEXTURELESS_BLOCK, scene_albedo
+
+    out = tmp_path / "scene"
+    result = subprocess.run([sys.executable, "-m", "recon", "synth", str(out), "--scene", "texture", "--views", "4",
+                             "--size", "96x72", "--seed", "3"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    info = json.loads((out / "scene.json").read_text())
+    assert info["seed"] == 3 and info["views"] == [f"view_{i:02d}.png" for i in range(4)]
+    assert cv2.imread(str(out / "images" / "view_03.png")).shape == (72, 96, 3)
+    views = load_views(out)  # a quarter turn apart: the ring spread over 4 views
+    cos = np.clip((np.trace(views[0].R @ views[1].R.T) - 1) / 2, -1, 1)
+    assert abs(np.degrees(np.arccos(cos)) - 90) < 10
+    (bx, by, bz), (cx, cy, cz) = TEXTURELESS_BLOCK
+    rng = np.random.default_rng(0)
+    top = np.c_[rng.uniform(cx - bx / 2, cx + bx / 2, 50), rng.uniform(cy - by / 2, cy + by / 2, 50), np.full(50, bz)]
+    assert np.ptp(scene_albedo("texture", top), axis=0).max() == 0  # one colour
+    (wx, wy, wz), (ux, uy, uz) = REPEATED_WALL
+    face = np.c_[np.full(50, ux - wx / 2), rng.uniform(-0.5, 0.3, 50), rng.uniform(0.05, 0.7, 50)]
+    shifted = face + [0, 0.2, 0.2]  # one brick along and two rows up: the same pattern
+    np.testing.assert_array_equal(scene_albedo("texture", face), scene_albedo("texture", shifted))
+    bad = subprocess.run([sys.executable, "-m", "recon", "synth", str(tmp_path / "x"), "--size", "big"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--size 'big'" in bad.stderr

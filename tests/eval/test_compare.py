@@ -15,7 +15,7 @@ from tests.conftest import SAMPLE
 
 def ring(n: int = 12) -> dict:
     """Cameras on a circle looking at the origin (cam_from_world)."""
-    from datasets.synthetic import look_at
+    from recon.synthetic.scenes import look_at
 
     out = {}
     for i in range(n):

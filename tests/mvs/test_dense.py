@@ -53,7 +53,7 @@ def test_depth_maps_with_true_cameras(synthetic_scene, method, good_fraction):
     """Per view, the share of textured pixels with ground truth that are within 1 % of the true depth
     (measured: plane sweep 0.94–0.96; SGBM 0.69–0.71, its pairs 30° apart exceed its disparity range
     here), and of the pixels with a depth, at least 90 % are within 1 % (measured: 94–97 %)."""
-    from datasets.synthetic import load_views
+    from recon.synthetic.scenes import load_views
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
     from recon.mvs.sgbm import SgbmOptions, sgbm_depth
 
@@ -269,7 +269,7 @@ def test_a_grazing_ground_is_swept_by_its_own_plane_family(synthetic_scene):
     """The building's ground, seen at 88° from the optical axis: fronto-parallel windows warp too
     much across views (measured 82–85 % of its pixels within 1 %); the plane family found from the
     scene's points (the ground) brings it to 95–97 %."""
-    from datasets.synthetic import load_views
+    from recon.synthetic.scenes import load_views
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
     from recon.mvs.views import DenseView, scene_planes, slanted_planes
 

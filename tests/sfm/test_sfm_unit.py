@@ -219,7 +219,7 @@ def test_view_graph_split_gives_overlapping_clusters_of_bounded_size():
 
 
 def test_cluster_split_sfm_matches_the_unsplit_run():
-    from datasets.synthetic_tracks import sequence_input
+    from recon.synthetic.tracks import sequence_input
     from recon.executor import LocalExecutor
     from recon.sfm.clusters import clustered_sfm
 

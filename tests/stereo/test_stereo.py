@@ -137,7 +137,7 @@ def test_depth_and_q_reprojection_formulas():
 
 
 def test_synthetic_pair_depth_and_cloud_match_the_truth(tmp_path, capsys):
-    from datasets.synthetic import build_mesh, cameras, stereo_pair
+    from recon.synthetic.scenes import build_mesh, cameras, stereo_pair
 
     B = 0.12
     view = cameras("object", 320, 240)[0]
@@ -172,7 +172,7 @@ def test_synthetic_pair_depth_and_cloud_match_the_truth(tmp_path, capsys):
 def test_sequence_chains_frames_by_icp(tmp_path, capsys):
     """Three pairs from a camera moving 3° at a time around the object: the ICP chain recovers the
     motion and the merged cloud is written."""
-    from datasets.synthetic import look_at, stereo_pair, View
+    from recon.synthetic.scenes import look_at, stereo_pair, View
 
     B, f = 0.2, 544.0
     K = np.array([[f, 0, 320.0], [0, f, 240.0], [0, 0, 1]])

@@ -7,7 +7,8 @@ from pathlib import Path
 
 
 def shared_datasets_dir() -> Path | None:
-    """``$RECON_DATA``, else ``../shared/datasets`` next to the repository (or its parents); None if absent."""
+    """``$RECON_DATA``, else ``shared/datasets`` beside the checkout of this package or one of its parent
+    folders; None if absent."""
     env = os.environ.get("RECON_DATA")
     if env:
         return Path(env) if Path(env).is_dir() else None

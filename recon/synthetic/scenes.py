@@ -1,8 +1,11 @@
 """Synthetic scenes with exact ground truth: textured meshes rendered from known cameras.
 
 Each scene is a triangle mesh (metres, z up) with a non-repeating procedural albedo (3D value noise
-over several octaves, so no two surface patches look alike) and Lambertian shading from a fixed
-light, so a surface point has the same colour in every view. Rendering casts one ray per sub-pixel
+over several octaves, so no two surface patches look alike; ``seed`` picks the noise) and Lambertian
+shading from a fixed light, so a surface point has the same colour in every view. Scenes: ``object``
+(boxes, a sphere and a cylinder on textured ground, a ring of 24 views), ``building`` (a house seen
+along an arc of 14 views) and ``texture`` (what breaks matching and stereo: a textureless block
+beside a wall of one repeated brick pattern, on textured ground; a ring of 24 views). Rendering casts one ray per sub-pixel
 (Open3D's CPU ray caster), 2×2 super-sampled for the colour; the depth is the exact z-depth of the ray
 through each pixel centre.
 
@@ -13,23 +16,23 @@ Layout written by ``write_scene(name, out)``::
     out/gt/depth/view_XX.pfm    z-depth in metres of each pixel centre, inf where the ray misses
     out/gt/mesh.ply             the scene mesh
     out/gt/points.ply           200 000 points sampled uniformly on the parts seen by a camera
-    out/scene.json              name, image size, extent (diagonal of the mesh's bounding box, m)
+    out/scene.json              name, image size, seed, extent (diagonal of the mesh's bounding box, m)
 
 Conventions: x = K (R X + t), COLMAP's pixel centres (pixel (0, 0) is centred at (0.5, 0.5)).
-Usage: ``python -m datasets.synthetic object OUT`` (scenes: object, building).
+Usage: ``recon synth OUT --scene object [--views N] [--size WxH] [--seed S]``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-SCENES = ("object", "building")
+SCENES = ("object", "building", "texture")
+DEFAULT_VIEWS = {"object": 24, "building": 14, "texture": 24}
+DEFAULT_SEED = 7
 LIGHT = np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])
 
 
@@ -90,6 +93,10 @@ def build_mesh(name: str):
         cylinder = o3d.geometry.TriangleMesh.create_cylinder(0.15, 0.9, resolution=40)
         cylinder.translate((-0.6, 0.5, 0.45))
         parts += [sphere, cylinder]
+    elif name == "texture":
+        parts = [_box((4.0, 4.0, 0.02), (0, 0, -0.01)),
+                 _box(*TEXTURELESS_BLOCK),
+                 _box(*REPEATED_WALL)]
     elif name == "building":
         parts = [_box((14.0, 10.0, 0.05), (0, 0, -0.025)),
                  _box((5.0, 2.0, 3.0), (0, 0, 1.5)),          # main block
@@ -106,27 +113,32 @@ def build_mesh(name: str):
     return mesh
 
 
-def cameras(name: str, width: int = 640, height: int = 480) -> list[View]:
-    """The scene's true cameras: neighbouring views at most 15° apart (see NOTES: periodic textures
-    and wide gaps mislead SfM)."""
+# the texture scene's parts: (size, centre), metres
+TEXTURELESS_BLOCK = ((0.9, 0.7, 0.6), (-0.45, 0.3, 0.3))
+REPEATED_WALL = ((0.1, 1.6, 0.9), (0.75, 0.0, 0.45))
+
+
+def cameras(name: str, width: int = 640, height: int = 480, views: int | None = None) -> list[View]:
+    """The scene's true cameras: ``views`` (default ``DEFAULT_VIEWS[name]``) spread along its path; with
+    the default counts neighbouring views are at most 15° apart (periodic textures and wide gaps
+    mislead SfM)."""
     f = 0.85 * width
     K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-    views = []
-    if name == "object":
-        for i in range(24):
-            a = 2 * np.pi * i / 24
+    if name not in SCENES:
+        raise ValueError(f"unknown synthetic scene {name!r}; choose from {', '.join(SCENES)}")
+    n = views or DEFAULT_VIEWS[name]
+    out = []
+    for i in range(n):
+        if name in ("object", "texture"):
+            a = 2 * np.pi * i / n
             c = (2.6 * np.cos(a), 2.6 * np.sin(a), 1.5 + 0.2 * np.sin(3 * a))
             R, t = look_at(c, (0, 0, 0.4))
-            views.append(View(f"view_{i:02d}.png", K, R, t, width, height))
-    elif name == "building":
-        for i in range(14):
-            a = np.deg2rad(-150 + 120 * i / 13)
+        else:  # building: an arc of 120°
+            a = np.deg2rad(-150 + 120 * i / max(n - 1, 1))
             c = (9.0 * np.cos(a), 9.0 * np.sin(a), 1.7)
             R, t = look_at(c, (-0.5, 0.3, 1.4))
-            views.append(View(f"view_{i:02d}.png", K, R, t, width, height))
-    else:
-        raise ValueError(f"unknown synthetic scene {name!r}; choose from {', '.join(SCENES)}")
-    return views
+        out.append(View(f"view_{i:02d}.png" if n <= 100 else f"view_{i:03d}.png", K, R, t, width, height))
+    return out
 
 
 def value_noise(points: np.ndarray, frequency: float, table: np.ndarray) -> np.ndarray:
@@ -151,7 +163,26 @@ def value_noise(points: np.ndarray, frequency: float, table: np.ndarray) -> np.n
     return out
 
 
-def albedo(points: np.ndarray, seed: int = 7, base_frequency: float = 3.0) -> np.ndarray:
+def scene_albedo(name: str, points: np.ndarray, seed: int = DEFAULT_SEED) -> np.ndarray:
+    """RGB albedo in [0, 1] of surface points of scene ``name``: the noise everywhere, but in the texture
+    scene a uniform grey block and a wall of identical bricks (0.2 × 0.1 m, light mortar)."""
+    rgb = albedo(points, seed)
+    if name == "texture":
+        def inside(part, margin=1e-3):
+            size, centre = (np.asarray(v, float) for v in part)
+            return np.all(np.abs(points - centre) <= size / 2 + margin, axis=1)
+
+        rgb[inside(TEXTURELESS_BLOCK)] = 0.62
+        wall = inside(REPEATED_WALL)
+        y, z = points[wall, 1], points[wall, 2]
+        row = np.floor(z / 0.1)
+        u = np.mod(y + 0.1 * (row % 2), 0.2)  # bricks offset every other row
+        mortar = (np.mod(z, 0.1) < 0.012) | (u < 0.012)
+        rgb[wall] = np.where(mortar[:, None], [0.85, 0.83, 0.78], [0.62, 0.27, 0.18])
+    return rgb
+
+
+def albedo(points: np.ndarray, seed: int = DEFAULT_SEED, base_frequency: float = 3.0) -> np.ndarray:
     """RGB albedo in [0, 1] of surface points (N×3 metres), the same from every view."""
     table = np.random.default_rng(seed).random((1 << 16, 3), dtype=np.float32)
     rgb = np.zeros((len(points), 3), np.float32)
@@ -188,8 +219,10 @@ def _cast(scene, view: View, u: np.ndarray, v: np.ndarray):
     return t, origins + dirs * np.where(np.isfinite(t), t, 0)[:, None], normals
 
 
-def render(scene, view: View, supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """(rgb uint8 H×W×3, z-depth float32 H×W with inf where nothing is hit)."""
+def render(scene, view: View, supersample: int = 2, name: str = "object",
+           seed: int = DEFAULT_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """(rgb uint8 H×W×3, z-depth float32 H×W with inf where nothing is hit) of scene ``name``'s mesh
+    (ray-casting ``scene``)."""
     h, w, s = view.height, view.width, supersample
     sub = (np.arange(s) + 0.5) / s
     u = (np.arange(w)[None, :, None, None] + sub[None, None, None, :]).repeat(h, 0).repeat(s, 2)
@@ -198,7 +231,7 @@ def render(scene, view: View, supersample: int = 2) -> tuple[np.ndarray, np.ndar
     hit = np.isfinite(t)
     colour = np.tile([0.55, 0.62, 0.70], (len(t), 1))  # flat sky
     shade = 0.35 + 0.65 * np.abs(normals[hit] @ LIGHT)
-    colour[hit] = albedo(points[hit]) * shade[:, None]
+    colour[hit] = scene_albedo(name, points[hit], seed) * shade[:, None]
     rgb = colour.reshape(h, w, s * s, 3).mean(axis=2)
     uc, vc = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     depth, _, _ = _cast(scene, view, uc.ravel(), vc.ravel())
@@ -228,8 +261,10 @@ def _visible_samples(mesh, scene, views: list[View], n: int, seed: int = 0) -> n
     return pts[rng.choice(len(pts), size=min(n, len(pts)), replace=False)]
 
 
-def write_scene(name: str, out: Path, width: int = 640, height: int = 480, n_views: int | None = None) -> Path:
-    """Render scene ``name`` into ``out`` (see the module docstring); returns ``out``."""
+def write_scene(name: str, out: Path, width: int = 640, height: int = 480, n_views: int | None = None,
+                views: int | None = None, seed: int = DEFAULT_SEED) -> Path:
+    """Render scene ``name`` into ``out`` (see the module docstring) from ``views`` cameras spread along its
+    path (default: the scene's own count), only the first ``n_views`` of them when given; returns ``out``."""
     import cv2
 
     from recon.io.colmap_model import write_cameras_model
@@ -238,13 +273,11 @@ def write_scene(name: str, out: Path, width: int = 640, height: int = 480, n_vie
 
     out = Path(out)
     mesh = build_mesh(name)
-    views = cameras(name, width, height)
-    if n_views is not None:
-        views = views[:n_views]
+    views = cameras(name, width, height, views)[:n_views]
     scene = _ray_scene(mesh)
     (out / "images").mkdir(parents=True, exist_ok=True)
     for view in views:
-        rgb, depth = render(scene, view)
+        rgb, depth = render(scene, view, name=name, seed=seed)
         cv2.imwrite(str(out / "images" / view.name), rgb[..., ::-1])
         write_pfm(out / "gt" / "depth" / (Path(view.name).stem + ".pfm"), depth)
     write_cameras_model(out / "gt" / "sparse", {v.name: (v.K, v.R, v.t, v.width, v.height) for v in views})
@@ -252,7 +285,7 @@ def write_scene(name: str, out: Path, width: int = 640, height: int = 480, n_vie
     write_ply(out / "gt" / "points.ply", PointCloud(_visible_samples(mesh, scene, views, 200_000)))
     lo, hi = mesh.get_min_bound(), mesh.get_max_bound()
     (out / "scene.json").write_text(json.dumps({
-        "name": name, "width": width, "height": height, "views": [v.name for v in views],
+        "name": name, "width": width, "height": height, "seed": seed, "views": [v.name for v in views],
         "extent_m": float(np.linalg.norm(hi - lo)), "bbox_min": lo.tolist(), "bbox_max": hi.tolist()}, indent=2))
     return out
 
@@ -263,8 +296,8 @@ def stereo_pair(name: str, left: View, baseline: float):
     Returns (left RGB, right RGB, left z-depth), so the true disparity is f·B/Z."""
     scene = _ray_scene(build_mesh(name))
     right = View("right.png", left.K, left.R, left.t - np.array([baseline, 0.0, 0.0]), left.width, left.height)
-    rgb_l, depth = render(scene, left)
-    rgb_r, _ = render(scene, right)
+    rgb_l, depth = render(scene, left, name=name)
+    rgb_r, _ = render(scene, right, name=name)
     return rgb_l, rgb_r, depth
 
 
@@ -280,20 +313,3 @@ def load_views(root: Path) -> list[View]:
         views.append(View(image.name, cam.calibration_matrix(), pose.rotation.matrix(),
                           np.asarray(pose.translation), cam.width, cam.height))
     return views
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Render a synthetic scene with exact ground truth.")
-    parser.add_argument("scene", choices=SCENES)
-    parser.add_argument("output", type=Path)
-    parser.add_argument("--size", default="640x480", help="WIDTHxHEIGHT (default %(default)s)")
-    parser.add_argument("--views", type=int, help="render only the first N views")
-    args = parser.parse_args(argv)
-    width, height = (int(x) for x in args.size.lower().split("x"))
-    write_scene(args.scene, args.output, width, height, args.views)
-    print(f"wrote {args.output}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

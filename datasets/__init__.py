@@ -1,1 +1,0 @@
-"""Dataset helpers: locating the shared datasets (``loaders``) and synthetic scenes with exact ground truth (``synthetic``)."""
