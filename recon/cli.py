@@ -481,13 +481,13 @@ def _cmd_run(args, until: str | None) -> int:
 
 
 def _print_info(ws) -> None:
-    from recon.pipeline import workspace_info
+    from recon.pipeline import format_counts, workspace_info
 
     rows = workspace_info(ws)
     print(f"workspace {ws.root}")
     print(f"{'stage':<10} {'status':<14} {'wall s':>8} {'peak MiB':>9}  counts")
     for r in rows:
-        counts = ", ".join(f"{k}={v}" for k, v in r["counts"].items() if isinstance(v, (int, float, str)))
+        counts = format_counts(r["counts"])
         wall = f"{r['wall_s']:.1f}" if r["wall_s"] is not None else "-"
         peak = f"{r['peak_rss_mb']:.0f}" if r["peak_rss_mb"] is not None else "-"
         print(f"{r['stage']:<10} {r['status']:<14} {wall:>8} {peak:>9}  {counts}")

@@ -10,6 +10,23 @@ import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Protocol
+
+
+class Executor(Protocol):
+    """What a stage may use to run work units: ``LocalExecutor`` and ``DaskExecutor`` implement it."""
+
+    workers: int  # units that run at once
+    worker_peak_mb: float  # the largest peak memory of a worker since it was last set to 0
+
+    def start(self) -> None:
+        """Start the workers ahead of the first unit (where that saves time)."""
+
+    def map_unordered(self, fn: Callable, items: Iterable, chunk: int = 1) -> Iterator[tuple[object, object]]:
+        """Yields (item, fn(item)) as units finish, in any order."""
+
+    def close(self, abort: bool = False) -> None:
+        """End the workers; ``abort``: at once, without waiting for running units."""
 
 
 def default_workers(requested: int) -> int:
@@ -262,7 +279,7 @@ def _single_thread_plugin():
     return SingleThread()
 
 
-def make_executor(kind: str, workers: int = 0, scheduler: str = ""):
+def make_executor(kind: str, workers: int = 0, scheduler: str = "") -> Executor:
     """``local`` (process pool, the default) or ``dask``."""
     if kind == "local":
         if scheduler:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from recon import Interrupted, OptionError, __version__
 from recon.config import RunOptions, validate
-from recon.executor import LocalExecutor, make_executor, peak_rss_mb, reset_peak_rss
+from recon.executor import Executor, make_executor, peak_rss_mb, reset_peak_rss
 from recon.workspace import Workspace, file_hash, now
 
 
@@ -39,7 +39,7 @@ class Context:
     options: RunOptions
     log: logging.Logger
     quiet: bool = False
-    executor: LocalExecutor = field(default=None)  # or a DaskExecutor: the same interface
+    executor: Executor = field(default=None)
 
     def __post_init__(self):
         if self.executor is None:
@@ -72,56 +72,51 @@ class _NoProgress:
 
 @dataclass(frozen=True)
 class Stage:
+    """A stage: its options section and the module holding ``run(ctx) -> dict`` and ``clear(workspace)``
+    (other names where one module holds two stages), imported when the stage is first called."""
+
     name: str
     section: str | None  # the options section the stage reads
-    run: Callable[[Context], dict]
-    clear: Callable[[Workspace], None]
-    extra_fingerprint: Callable[[Context], object] | None = None
+    module: str
+    run_name: str = "run"
+    clear_name: str = "clear"
+    extra_fingerprint_name: str | None = None  # a function of the context: inputs the options do not say
     outputs: tuple[str, ...] = ()  # workspace-relative files, folders or globs it writes
     tables: tuple[str, ...] = ()  # database tables it writes
+
+    def _function(self, name: str) -> Callable:
+        return getattr(importlib.import_module(self.module), name)
+
+    def run(self, ctx: Context) -> dict:
+        return self._function(self.run_name)(ctx)
+
+    def clear(self, ws: Workspace) -> None:
+        self._function(self.clear_name)(ws)
+
+    def extra_fingerprint(self, ctx: Context):
+        return self._function(self.extra_fingerprint_name)(ctx) if self.extra_fingerprint_name else None
 
 
 # outputs verified by size only on a cache hit (hashed when written): the bulk of a dense run
 _SIZE_ONLY = ("dense/images/", "dense/stereo/")
 
-
-def _lazy(module: str, name: str) -> Callable:
-    """``module.name``, imported on the first call: a run up to the matches does not import SfM (0.4 s)."""
-
-    def call(*args):
-        return getattr(importlib.import_module(module), name)(*args)
-
-    call.__qualname__ = f"{module}.{name}"
-    return call
-
-
-def _stages() -> list[Stage]:
-    from recon import ingest, mesh, report
-    from recon.features import extract, match, pairs, verify
-
-    sfm, mvs = "recon.sfm.stage", "recon.mvs.stage"
-    return [
-        Stage("ingest", "ingest", ingest.run, ingest.clear, extra_fingerprint=ingest.folder_listing,
-              outputs=("ingest.json",), tables=("cameras", "images")),
-        Stage("features", "features", extract.run, extract.clear, tables=("keypoints", "descriptors")),
-        Stage("pairs", "pairs", pairs.run, pairs.clear, extra_fingerprint=pairs.pairs_file_digest,
-              outputs=("pairs.txt",)),
-        Stage("matches", "matches", match.run, match.clear, tables=("matches",)),
-        Stage("geometry", "geometry", verify.run, verify.clear, tables=("two_view_geometries", "cameras")),
-        Stage("sfm", "sfm", _lazy(sfm, "run"), _lazy(sfm, "clear"), outputs=("sparse",)),
-        Stage("dense", "dense", _lazy(mvs, "run"), _lazy(mvs, "clear"),
-              outputs=("dense/views.json", "dense/images", "dense/stereo")),
-        Stage("fusion", "fusion", _lazy(mvs, "run_fusion"), _lazy(mvs, "clear_fusion"),
-              outputs=("dense/fused.ply", "dense/fused_model*.ply", "dense/parts.json")),
-        Stage("mesh", "mesh", mesh.run, mesh.clear, outputs=("mesh/mesh.ply", "mesh/mesh_closed.ply")),
-        Stage("export", None, mesh.run_export, mesh.clear_exports, outputs=("mesh/mesh.glb", "mesh/mesh.obj")),
-        Stage("report", None, report.run, report.clear, outputs=("report.html",)),
-    ]
-
-
-STAGE_NAMES = [
-    "ingest", "features", "pairs", "matches", "geometry", "sfm", "dense", "fusion", "mesh", "export", "report",
+STAGES = [
+    Stage("ingest", "ingest", "recon.ingest", extra_fingerprint_name="folder_listing", outputs=("ingest.json",),
+          tables=("cameras", "images")),
+    Stage("features", "features", "recon.features.extract", tables=("keypoints", "descriptors")),
+    Stage("pairs", "pairs", "recon.features.pairs", extra_fingerprint_name="pairs_file_digest",
+          outputs=("pairs.txt",)),
+    Stage("matches", "matches", "recon.features.match", tables=("matches",)),
+    Stage("geometry", "geometry", "recon.features.verify", tables=("two_view_geometries", "cameras")),
+    Stage("sfm", "sfm", "recon.sfm.stage", outputs=("sparse",)),
+    Stage("dense", "dense", "recon.mvs.stage", outputs=("dense/views.json", "dense/images", "dense/stereo")),
+    Stage("fusion", "fusion", "recon.mvs.stage", "run_fusion", "clear_fusion",
+          outputs=("dense/fused.ply", "dense/fused_model*.ply", "dense/parts.json")),
+    Stage("mesh", "mesh", "recon.mesh", outputs=("mesh/mesh.ply", "mesh/mesh_closed.ply")),
+    Stage("export", None, "recon.mesh", "run_export", "clear_exports", outputs=("mesh/mesh.glb", "mesh/mesh.obj")),
+    Stage("report", None, "recon.report", outputs=("report.html",)),
 ]
+STAGE_NAMES = [stage.name for stage in STAGES]
 
 
 def fingerprint(stage: Stage, ctx: Context, upstream: str) -> str:
@@ -131,7 +126,7 @@ def fingerprint(stage: Stage, ctx: Context, upstream: str) -> str:
         "stage": stage.name,
         "options": dataclasses.asdict(ctx.options.section(stage.section)) if stage.section else None,
         "upstream": upstream,
-        "extra": stage.extra_fingerprint(ctx) if stage.extra_fingerprint else None,
+        "extra": stage.extra_fingerprint(ctx),
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -230,7 +225,7 @@ def _run_locked(ctx: Context, last: int) -> dict:
     ws.notices.clear()
     if any(state.get(name, {}).get("status") != "done" for name in STAGE_NAMES[: last + 1]):
         ctx.executor.start()  # a stage will run: the workers start while the driver prepares it
-    stages = _stages()
+    stages = STAGES
     if untrusted:  # nothing on disk can be vouched for: every stage starts from nothing
         for stage in stages:
             stage.clear(ws)
@@ -319,16 +314,15 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
             "options": dataclasses.asdict(ctx.options.section(stage.section)) if stage.section else None,
         }
         ws.write_summary(summary)
-        log.info(f"[{stage.name}] done in {wall:.1f} s: " + ", ".join(f"{k}={v}" for k, v in _flat(counts)))
+        log.info(f"[{stage.name}] done in {wall:.1f} s: {format_counts(counts)}")
         if repair and outputs["digest"] == record["digest"]:
             log.info(f"[{stage.name}] repaired: the same outputs as before, so the stages after it stay valid")
         upstream = f"{fp}:{outputs['digest']}"
 
 
-def _flat(counts: dict):
-    for key, value in counts.items():
-        if isinstance(value, (int, float, str)):
-            yield key, value
+def format_counts(counts: dict, number: Callable[[object], str] = str) -> str:
+    """A stage's scalar counts as ``key=value, ...`` (lists and tables left to summary.json)."""
+    return ", ".join(f"{k}={number(v)}" for k, v in counts.items() if isinstance(v, (int, float, str)))
 
 
 def workspace_info(ws: Workspace) -> list[dict]:

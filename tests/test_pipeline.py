@@ -232,8 +232,12 @@ def test_chunked_work_units_give_every_item_its_result():
     assert (chunk_size(120, 2), chunk_size(10, 2), chunk_size(10_000, 2)) == (7, 1, 16)
 
 
-def test_stage_names_follow_the_stages_in_order():
-    """``run_pipeline`` decides from ``STAGE_NAMES`` (before it imports the stages) which stages will run."""
-    from recon.pipeline import STAGE_NAMES, _stages
-
-    assert [stage.name for stage in _stages()] == STAGE_NAMES
+def test_importing_the_pipeline_imports_no_stage_module():
+    """The stage table names its modules; they load when their stage runs (a run up to the matches does
+    not import SfM, dense or the report), and nothing imports in a cycle."""
+    code = ("import sys, recon.pipeline\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('recon.sfm', 'recon.mvs', 'recon.report', "
+            "'recon.mesh', 'recon.features', 'recon.ingest', 'pycolmap', 'open3d'))))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"

@@ -1,7 +1,7 @@
 """Two-view geometric verification with OpenCV USAC, classified like COLMAP, and focal self-calibration.
 
 For each matched pair: F and H (pixels), and E (normalised coordinates) when both cameras have a trusted
-focal length. Configuration, as COLMAP's ``TwoViewGeometry``: CALIBRATED when E explains nearly as many
+focal length. Configuration (``TwoViewConfig``, COLMAP's values): CALIBRATED when E explains nearly as many
 matches as F, else UNCALIBRATED; PLANAR / PANORAMIC (calibrated) or PLANAR_OR_PANORAMIC (uncalibrated)
 when H explains most of them; DEGENERATE when too few inliers. Only the inliers of the chosen model are
 stored, with F, E, H and the relative pose ``cam2_from_cam1`` (unit translation) where E was found.
@@ -25,15 +25,15 @@ from recon.config import GeometryOptions, MatchOptions
 from recon.executor import chunk_size
 from recon.features.match import epipole_inside, guided_matches, unit_descriptors
 from recon.geometry import rotmat_to_quat
+from recon.graph import UnionFind
 from recon.geometry.two_view import essential_from_pose, refine_relative_pose, refine_relative_poses, sampson_errors
-from recon.io.database import Database, TwoViewGeometry, clear_read_cache, pair_id, pair_ids, read_cached
+from recon.io.database import (
+    Database, TwoViewConfig, TwoViewGeometry, clear_read_cache, pair_id, pair_ids, read_cached,
+)
 from recon.workspace import Workspace
 
-UNDEFINED, DEGENERATE, CALIBRATED, UNCALIBRATED, PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC = 0, 1, 2, 3, 4, 5, 6
-CONFIG_NAMES = {
-    0: "undefined", 1: "degenerate", 2: "calibrated", 3: "uncalibrated", 4: "planar", 5: "panoramic",
-    6: "planar_or_panoramic",
-}
+_TWO_VIEW_POSES = (TwoViewConfig.CALIBRATED, TwoViewConfig.UNCALIBRATED)  # an F (and E) that guides matching
+
 
 
 def _usac(method: str) -> int:
@@ -123,7 +123,7 @@ def verify_matches(p1, p2, matches, K1, K2, opts: GeometryOptions, fh=None) -> T
     inlier mask, H and its mask already estimated from these matches (by the self-calibration pass).
     """
     n = len(matches)
-    empty = TwoViewGeometry(DEGENERATE, np.zeros((0, 2), np.uint32))
+    empty = TwoViewGeometry(TwoViewConfig.DEGENERATE, np.zeros((0, 2), np.uint32))
     if n < opts.min_num_inliers:
         return empty
     x1 = p1[matches[:, 0]].astype(np.float64)
@@ -143,20 +143,21 @@ def verify_matches(p1, p2, matches, K1, K2, opts: GeometryOptions, fh=None) -> T
         n_e = int(e_mask.sum())
     min_inliers = max(opts.min_num_inliers, opts.min_inlier_ratio * n)
     if E is not None and n_e >= min_inliers and n_e >= opts.min_e_f_inlier_ratio * n_f:
-        config, mask, n_best = CALIBRATED, e_mask, n_e
+        config, mask, n_best = TwoViewConfig.CALIBRATED, e_mask, n_e
     elif F is not None and n_f >= min_inliers:
-        config, mask, n_best = UNCALIBRATED, f_mask, n_f
+        config, mask, n_best = TwoViewConfig.UNCALIBRATED, f_mask, n_f
         R = t = None
     else:
         return empty
     if H is not None and n_h > opts.max_h_inlier_ratio * n_best:
-        if config == CALIBRATED:
+        if config == TwoViewConfig.CALIBRATED:
             # K2⁻¹ H K1 = R + t nᵀ / d: a rotation (equal singular values) when the baseline is nil
             s = np.linalg.svd(np.linalg.inv(K2) @ H @ K1, compute_uv=False)
-            config = PANORAMIC if s[0] / s[2] - 1 < 2 * np.radians(opts.panoramic_max_angle_deg) else PLANAR
+            pure_rotation = s[0] / s[2] - 1 < 2 * np.radians(opts.panoramic_max_angle_deg)
+            config = TwoViewConfig.PANORAMIC if pure_rotation else TwoViewConfig.PLANAR
         else:
-            config = PLANAR_OR_PANORAMIC
-        if config != CALIBRATED and n_h >= n_best:
+            config = TwoViewConfig.PLANAR_OR_PANORAMIC
+        if config != TwoViewConfig.CALIBRATED and n_h >= n_best:
             mask = h_mask
     geom = TwoViewGeometry(config, matches[mask].astype(np.uint32), F, E, H)
     if R is not None:
@@ -295,7 +296,7 @@ def verify_pair(task: VerifyTask):
         return F, int(f_mask.sum()), int(h_mask.sum()), x1[keep], x2[keep], fh
     geom = verify_matches(p1, p2, matches, task.K1, task.K2, task.options, task.fh)
     if (task.options.guided_matching and task.match_options is not None and geom.F is not None
-            and geom.config in (CALIBRATED, UNCALIBRATED) and len(geom.inliers) < task.options.guided_below
+            and geom.config in _TWO_VIEW_POSES and len(geom.inliers) < task.options.guided_below
             and not (task.sizes and epipole_inside(geom.F, *task.sizes, task.options.guided_epipole_margin))):
         # without the first pass's reference: with it the temple's weak pairs keep fewer matches (7 778
         # verified inliers, not 9 632) and our SfM's AUC@5 there (unknown focal) falls from 96 to 58
@@ -304,7 +305,7 @@ def verify_pair(task: VerifyTask):
         guided = guided_matches(p1, p2, d1, d2, geom.F, task.options.max_error, task.match_options)
         if len(guided) > len(geom.inliers):
             regeom = verify_matches(p1, p2, guided, task.K1, task.K2, task.options)
-            if regeom.config in (CALIBRATED, UNCALIBRATED) and len(regeom.inliers) > len(geom.inliers):
+            if regeom.config in _TWO_VIEW_POSES and len(regeom.inliers) > len(geom.inliers):
                 geom = regeom
     return geom
 
@@ -420,12 +421,13 @@ def run(ctx) -> dict:
 
 def match_graph_statistics(geoms: dict, image_ids: list[int], opts: GeometryOptions) -> dict:
     """Pairs tried and verified, inliers per verified pair (median, p10), configurations, components."""
-    verified = {k: g for k, g in geoms.items() if g.config != DEGENERATE and len(g.inliers) >= opts.min_num_inliers}
+    verified = {k: g for k, g in geoms.items()
+                if g.config != TwoViewConfig.DEGENERATE and len(g.inliers) >= opts.min_num_inliers}
     inliers = np.array([len(g.inliers) for g in verified.values()])
     sizes = sorted(connected_component_sizes(image_ids, list(verified)), reverse=True)
     configs: dict[str, int] = {}
     for g in geoms.values():
-        name = CONFIG_NAMES.get(g.config, str(g.config))
+        name = TwoViewConfig(g.config).name.lower()
         configs[name] = configs.get(name, 0) + 1
     return {
         "pairs_tried": len(geoms),
@@ -439,19 +441,8 @@ def match_graph_statistics(geoms: dict, image_ids: list[int], opts: GeometryOpti
 
 
 def connected_component_sizes(nodes: list, edges: list[tuple]) -> list[int]:
-    """Sizes of the connected components of an undirected graph (union–find)."""
-    parent = {n: n for n in nodes}
-
-    def root(n):
-        while parent[n] != n:
-            parent[n] = parent[parent[n]]
-            n = parent[n]
-        return n
-
+    """Sizes of the connected components of an undirected graph."""
+    sets = UnionFind(nodes)
     for a, b in edges:
-        parent[root(a)] = root(b)
-    sizes: dict = {}
-    for n in nodes:
-        r = root(n)
-        sizes[r] = sizes.get(r, 0) + 1
-    return list(sizes.values())
+        sets.union(a, b)
+    return [len(g) for g in sets.groups()]

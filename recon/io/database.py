@@ -17,6 +17,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
+from enum import IntEnum
 from pathlib import Path
 
 import numpy as np
@@ -51,11 +52,23 @@ class DbImage:
     camera_id: int
 
 
+class TwoViewConfig(IntEnum):
+    """The configuration of a verified pair, with COLMAP's ``TwoViewGeometry::ConfigurationType`` values."""
+
+    UNDEFINED = 0
+    DEGENERATE = 1
+    CALIBRATED = 2
+    UNCALIBRATED = 3
+    PLANAR = 4
+    PANORAMIC = 5
+    PLANAR_OR_PANORAMIC = 6
+
+
 @dataclass
 class TwoViewGeometry:
     """Verified geometry of one pair; ``inliers`` index the keypoints of (image_id1, image_id2)."""
 
-    config: int
+    config: TwoViewConfig
     inliers: np.ndarray
     F: np.ndarray | None = None
     E: np.ndarray | None = None
@@ -326,7 +339,7 @@ class Database:
         ):
             inl = np.frombuffer(data, np.uint32).reshape(rows, 2).copy() if rows else np.zeros((0, 2), np.uint32)
             out[pair_ids(pid)] = TwoViewGeometry(
-                config, inl, mat(F, (3, 3)), mat(E, (3, 3)), mat(H, (3, 3)), mat(q, (4,)), mat(t, (3,))
+                TwoViewConfig(config), inl, mat(F, (3, 3)), mat(E, (3, 3)), mat(H, (3, 3)), mat(q, (4,)), mat(t, (3,))
             )
         return out
 

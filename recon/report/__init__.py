@@ -41,11 +41,11 @@ def _fmt(v) -> str:
 
 
 def _overview(ws, summary) -> str:
-    from recon.pipeline import workspace_info
+    from recon.pipeline import format_counts, workspace_info
 
     rows = []
     for r in workspace_info(ws):
-        counts = ", ".join(f"{k}={_fmt(v)}" for k, v in r["counts"].items() if isinstance(v, (int, float, str)))
+        counts = format_counts(r["counts"], _fmt)
         rows.append([r["stage"], r["status"], _fmt(r["wall_s"]), _fmt(r["peak_rss_mb"]), counts])
     meta = read_json(ws.meta_path) or {}
     return (f"<p>Images: {html.escape(str(meta.get('images_dir', '')))} — recon {html.escape(str(summary.get('recon_version', '')))}</p>"

@@ -16,11 +16,12 @@ import numpy as np
 
 from recon.camera.projection import EXTRA_PARAMS, FOCAL_PARAMS, param_map, project, unproject
 from recon.config import SfmOptions
-from recon.features.verify import CALIBRATED, PLANAR, UNCALIBRATED
+from recon.io.database import TwoViewConfig
 from recon.sfm.ba import BAOptions, BAProblem, solve
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import Tracks, build_tracks
 
+_INITIAL_PAIR_CONFIGS = (TwoViewConfig.CALIBRATED, TwoViewConfig.UNCALIBRATED, TwoViewConfig.PLANAR)
 
 
 @dataclass
@@ -184,7 +185,7 @@ class IncrementalMapper:
         """Best pair by inliers × triangulation angle among unexcluded images; returns (i, j, R, t)."""
         candidates = sorted(
             ((len(g.inliers), k) for k, g in self.data.geometries.items()
-             if g.config in (CALIBRATED, UNCALIBRATED, PLANAR) and k[0] not in excluded and k[1] not in excluded
+             if g.config in _INITIAL_PAIR_CONFIGS and k[0] not in excluded and k[1] not in excluded
              and len(g.inliers) >= self.opt.init_min_inliers),
             reverse=True,
         )[: self.opt.init_max_candidates]

@@ -13,6 +13,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from recon.graph import UnionFind
+
 
 @dataclass
 class Tracks:
@@ -25,27 +27,15 @@ class Tracks:
 
 def _split_consistently(nodes: np.ndarray, edges: np.ndarray, node_image: np.ndarray) -> list[np.ndarray]:
     """Union-find over ``edges`` (in order) that never joins two keypoints of one image."""
-    parent = {int(n): int(n) for n in nodes}
-    images = {int(n): {int(node_image[n])} for n in nodes}
-
-    def find(x):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
+    sets = UnionFind(int(n) for n in nodes)
+    images = {int(n): {int(node_image[n])} for n in nodes}  # per root
     for a, b in edges:
-        ra, rb = find(int(a)), find(int(b))
+        ra, rb = sets.find(int(a)), sets.find(int(b))
         if ra == rb or images[ra] & images[rb]:
             continue
-        if len(images[ra]) < len(images[rb]):
-            ra, rb = rb, ra
-        parent[rb] = ra
-        images[ra] |= images.pop(rb)
-    groups: dict[int, list[int]] = {}
-    for n in parent:
-        groups.setdefault(find(n), []).append(n)
-    return [np.array(g) for g in groups.values() if len(g) >= 2]
+        root = sets.union(ra, rb)
+        images[root] = images.pop(ra) | images.pop(rb)
+    return [np.array(g) for g in sets.groups() if len(g) >= 2]
 
 
 def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], np.ndarray]) -> Tracks:

@@ -13,12 +13,10 @@ from recon.features.match import (
     BestMatches, coarse_to_fine_matches, epipole_inside, guided_matches, match_brute, match_descriptors,
     similarities, unit_descriptors,
 )
-from recon.features.verify import (
-    CALIBRATED, PANORAMIC, PLANAR, UNCALIBRATED, connected_component_sizes, max_iterations, self_calibrate_focal,
-    verify_matches,
-)
+from recon.features.verify import connected_component_sizes, max_iterations, self_calibrate_focal, verify_matches
 from recon.geometry import quat_to_rotmat, rotation_angle_deg, rotmat_to_quat, skew
 from recon.geometry.two_view import refine_relative_pose, refine_relative_poses
+from recon.io.database import TwoViewConfig
 from scipy.spatial.transform import Rotation
 
 
@@ -191,7 +189,7 @@ def synthetic_pair(kind: str, n=400, seed=0, noise=0.3):
 def test_general_scene_is_calibrated_with_accurate_pose():
     x1, x2, m, K, R, t = synthetic_pair("general")
     g = verify_matches(x1, x2, m, K, K, GeometryOptions())
-    assert g.config == CALIBRATED
+    assert g.config == TwoViewConfig.CALIBRATED
     outliers_kept = int((g.inliers[:, 0] < len(m) // 5).sum())  # a random point can lie on its epipolar line
     assert len(g.inliers) - outliers_kept >= 0.78 * len(m) and outliers_kept <= 3
     # 0.3 px noise, 44° field of view: rotation about y and translation along x trade off at ~0.1°
@@ -199,7 +197,7 @@ def test_general_scene_is_calibrated_with_accurate_pose():
     assert np.degrees(np.arccos(np.clip(g.tvec @ t / np.linalg.norm(t), -1, 1))) < 1.0
     # without trusted intrinsics: F only
     g = verify_matches(x1, x2, m, None, None, GeometryOptions())
-    assert g.config == UNCALIBRATED and g.qvec is None and g.E is None
+    assert g.config == TwoViewConfig.UNCALIBRATED and g.qvec is None and g.E is None
     F_true = np.linalg.inv(K).T @ skew(t) @ R @ np.linalg.inv(K)
     F = g.F / np.linalg.norm(g.F) * np.sign(g.F.ravel() @ F_true.ravel())
     assert np.abs(F - F_true / np.linalg.norm(F_true)).max() < 0.01
@@ -220,19 +218,19 @@ def test_ransac_iterations_suffice_for_the_fewest_inliers_a_pair_is_accepted_wit
         x1, x2, m, K, *_ = synthetic_pair("general", n=25, seed=seed)
         x2[:10] = np.random.default_rng(seed).uniform([0, 0], [640, 480], (10, 2))
         g = verify_matches(x1, x2, m, None, None, opts)
-        assert g.config == UNCALIBRATED and (g.inliers[:, 0] >= 10).sum() == 15, seed
+        assert g.config == TwoViewConfig.UNCALIBRATED and (g.inliers[:, 0] >= 10).sum() == 15, seed
 
 
 def test_planar_and_pure_rotation_scenes_are_classified():
     x1, x2, m, K, *_ = synthetic_pair("planar")
-    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == PLANAR
+    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == TwoViewConfig.PLANAR
     x1, x2, m, K, *_ = synthetic_pair("rotation")
-    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == PANORAMIC
+    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == TwoViewConfig.PANORAMIC
 
 
 def test_too_few_matches_is_degenerate():
     x1, x2, m, K, *_ = synthetic_pair("general", n=10)
-    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == 1
+    assert verify_matches(x1, x2, m, K, K, GeometryOptions()).config == TwoViewConfig.DEGENERATE
 
 
 def test_self_calibration_recovers_focal_and_detects_degeneracy():

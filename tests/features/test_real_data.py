@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from recon.io.groundtruth import read_middlebury_par, read_strecha_folder
-from recon.features.verify import CALIBRATED
+from recon.io.database import TwoViewConfig
 from recon.geometry import quat_to_rotmat, rotation_angle_deg, skew
 from recon.io.database import pair_id
 from tests.conftest import dataset
@@ -65,7 +65,7 @@ def _pair_errors(ws, gt):
             l2, l1 = x1 @ F.T, x2 @ F
             d = np.abs((x2 * l2).sum(1))
             epi = 0.5 * (d / np.hypot(l2[:, 0], l2[:, 1]) + d / np.hypot(l1[:, 0], l1[:, 1]))
-            rot_err = rotation_angle_deg(quat_to_rotmat(g.qvec).T @ R) if g.config == CALIBRATED else None
+            rot_err = rotation_angle_deg(quat_to_rotmat(g.qvec).T @ R) if g.config == TwoViewConfig.CALIBRATED else None
             ratio = len(g.inliers) / max(raw.get(pair_id(a, b), 1), 1)
             out.append((rotation_angle_deg(R), rot_err, float(np.median(epi)), ratio))
     return out
