@@ -258,7 +258,7 @@ canvas{border:1px solid #ccc}"""
 
 def build_report(ws, gt: Path | None = None) -> Path:
     """Write ``WORKSPACE/report.html`` and return its path."""
-    summary = ws.read_summary()
+    summary = ws.read_summary(repair=False)
     sparse, rec = _sparse(ws, summary)
     features, matches = _features_and_matches(ws)
     dense, mesh, viewer_data = _dense_and_mesh(ws, rec)
