@@ -53,7 +53,7 @@ def colmap_fusion(ws, out: Path) -> np.ndarray:
 
     from recon.io.maps import write_colmap_array
     from recon.mvs.fusion import depth_normals
-    from recon.mvs.stage import dense_dir, load_depth_views
+    from recon.mvs.stage import load_depth_views
 
     names, views, _ = load_depth_views(ws)
     (out / "images").mkdir(parents=True)
@@ -61,7 +61,7 @@ def colmap_fusion(ws, out: Path) -> np.ndarray:
     (out / "stereo" / "normal_maps").mkdir(parents=True)
     cams = {}
     for name, v in zip(names, views):
-        shutil.copy(dense_dir(ws) / "images" / f"{Path(name).stem}.png", out / "images" / name)
+        shutil.copy(ws.dense_images_dir / f"{Path(name).stem}.png", out / "images" / name)
         write_colmap_array(out / "stereo" / "depth_maps" / f"{name}.geometric.bin",
                            np.where(np.isfinite(v.depth), v.depth, 0))
         write_colmap_array(out / "stereo" / "normal_maps" / f"{name}.geometric.bin", depth_normals(v) @ v.R.T)

@@ -92,11 +92,11 @@ def check_colmap(ws, options, gt: Path | None = None, sides=SIDES, log=None) -> 
     from recon.eval.compare import compare_poses, model_statistics
     from recon.eval.poses import poses_of, read_gt_poses
 
-    ours_model = ws.root / "sparse" / "0"
+    ours_model = ws.model_dir(0)
     sfm_state = ws.read_state().get("sfm", {})
     if sfm_state.get("status") != "done" or not ours_model.is_dir():
         raise ReconError(f"{ws.root}: no finished sparse model; run `recon sfm` first")
-    check_dir = ws.root / "check"
+    check_dir = ws.check_dir
     key = {"sfm": sfm_state["fingerprint"], "sides": list(sides), "gt": str(gt) if gt else None,
            "features": [options.features.max_image_size, options.features.max_num_features]}
     previous = read_json(check_dir / "colmap.json")

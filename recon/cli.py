@@ -524,7 +524,7 @@ def _cmd_eval_poses(args) -> int:
 
 
 def _model_dir(path: Path) -> Path:
-    model = _read_only(path).root / "sparse" / "0" if (path / "workspace.json").exists() else path
+    model = _read_only(path).model_dir(0) if (path / "workspace.json").exists() else path
     if not model.is_dir():
         raise ReconError(f"{model}: no COLMAP model here")
     return model
@@ -549,7 +549,7 @@ def _cmd_eval_cloud(args) -> int:
     tolerances = _parse_floats(args.tolerances, "--tolerances")
     path = args.reconstruction
     if (path / "workspace.json").exists():
-        path = _read_only(path).root / "dense" / "fused.ply"
+        path = _read_only(path).fused_path
     rec = read_point_cloud(path)
     gt = read_point_cloud(args.gt, mesh_samples=args.mesh_samples)
     points = rec.points

@@ -19,10 +19,10 @@ from recon import ReconError
 FORMATS = ("colmap", "ply", "glb", "obj", "nerfstudio")
 
 
-def _model(root: Path):
+def _model(ws):
     import pycolmap
 
-    model = root / "sparse" / "0"
+    model = ws.model_dir(0)
     if not (model / "images.bin").exists():
         raise ReconError(f"{model}: no sparse model in this workspace (run `recon sfm` first)")
     return pycolmap.Reconstruction(str(model))
@@ -33,12 +33,14 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
     from recon.io.colmap_model import write_reconstruction
     from recon.io.ply import PointCloud, read_mesh, write_mesh, write_ply
 
-    root, out = Path(root), Path(out)
+    from recon.workspace import Workspace
+
+    ws, out = Workspace(root), Path(out)
     if fmt not in FORMATS:
         raise ReconError(f"export format {fmt!r}: one of {', '.join(FORMATS)}")
     out.mkdir(parents=True, exist_ok=True)
     if fmt == "colmap":
-        rec = _model(root)
+        rec = _model(ws)
         tmp = out / ".sparse.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         write_reconstruction(rec, tmp, text)
@@ -46,17 +48,17 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
         tmp.rename(out / "sparse")
         return sorted((out / "sparse").iterdir())
     if fmt == "ply":
-        fused = root / "dense" / "fused.ply"
+        fused = ws.fused_path
         if fused.exists():
             shutil.copyfile(fused, out / "fused.ply")
             return [out / "fused.ply"]
-        rec = _model(root)
+        rec = _model(ws)
         pts = list(rec.points3D.values())
         write_ply(out / "sparse.ply", PointCloud(np.array([p.xyz for p in pts]),
                                                  np.array([p.color for p in pts], np.uint8)))
         return [out / "sparse.ply"]
     if fmt in ("glb", "obj"):
-        source = root / "mesh" / "mesh.ply"
+        source = ws.mesh_path
         if not source.exists():
             raise ReconError(f"{source}: no mesh in this workspace (run the pipeline through the mesh stage)")
         mesh = read_mesh(source)
@@ -68,10 +70,8 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
     from recon.io.nerfstudio import write_transforms
     from recon.mvs.views import load_views
 
-    from recon.workspace import Workspace
-
-    rec = _model(root)
-    views, _ = load_views(rec, Workspace(root).images_dir, out / "images", max_size)
+    rec = _model(ws)
+    views, _ = load_views(rec, ws.images_dir, out / "images", max_size)
     frames = [{"file_path": f"images/{Path(v.name).stem}.png", "K": v.K, "R": v.R, "t": v.t,
                "width": v.width, "height": v.height} for v in views]
     write_transforms(out / "transforms.json", frames)

@@ -9,7 +9,11 @@ Layout::
       ingest.json      every file found, used or rejected with the reason; duplicates; camera groups and priors
       pairs.txt        the image pairs chosen for matching (one "name1 name2" per line)
       sparse/N/        COLMAP binary models, 0 the largest
-      dense/ mesh/     dense depth maps, fused cloud, meshes
+      sparse/clusters.json  a cluster-split SfM run's view-graph parts
+      check/           the COLMAP comparison
+      dense/           images/, stereo/depth_maps/, stereo/confidence/, views.json, fused.ply
+      mesh/            mesh.ply, mesh_closed.ply, mesh.glb, mesh.obj
+      report.html      the report
       state.json       per stage: fingerprint, status, and the size and hash of every file it wrote
       summary.json     per stage: times, peak memory, counts, options
       log.txt          the structured log of every run
@@ -77,6 +81,56 @@ class Workspace:
     @property
     def log_path(self) -> Path:
         return self.root / "log.txt"
+
+    @property
+    def sparse_dir(self) -> Path:
+        return self.root / "sparse"
+
+    def model_dir(self, number: int = 0) -> Path:
+        """``sparse/N``: SfM model N (0 the largest)."""
+        return self.sparse_dir / str(number)
+
+    @property
+    def clusters_path(self) -> Path:
+        return self.sparse_dir / "clusters.json"
+
+    @property
+    def check_dir(self) -> Path:
+        return self.root / "check"
+
+    @property
+    def dense_dir(self) -> Path:
+        return self.root / "dense"
+
+    @property
+    def dense_images_dir(self) -> Path:
+        return self.dense_dir / "images"
+
+    @property
+    def views_path(self) -> Path:
+        return self.dense_dir / "views.json"
+
+    def depth_map_path(self, name: str) -> Path:
+        return self.dense_dir / "stereo" / "depth_maps" / f"{name}.photometric.bin"
+
+    def confidence_path(self, name: str) -> Path:
+        return self.dense_dir / "stereo" / "confidence" / f"{name}.ncc.bin"
+
+    @property
+    def fused_path(self) -> Path:
+        return self.dense_dir / "fused.ply"
+
+    @property
+    def mesh_dir(self) -> Path:
+        return self.root / "mesh"
+
+    @property
+    def mesh_path(self) -> Path:
+        return self.mesh_dir / "mesh.ply"
+
+    @property
+    def report_path(self) -> Path:
+        return self.root / "report.html"
 
     # one writer ------------------------------------------------------------------------------
     @contextmanager

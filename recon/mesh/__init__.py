@@ -20,16 +20,12 @@ from recon.camera import integer_centred
 from recon.io.ply import read_mesh, read_point_cloud, write_mesh
 
 
-def mesh_dir(ws) -> Path:
-    return ws.root / "mesh"
-
-
 def clear(ws) -> None:
-    ws.remove(mesh_dir(ws) / "mesh.ply", mesh_dir(ws) / "mesh_closed.ply")
+    ws.remove(ws.mesh_path, ws.mesh_dir / "mesh_closed.ply")
 
 
 def clear_exports(ws) -> None:
-    ws.remove(mesh_dir(ws) / "mesh.glb", mesh_dir(ws) / "mesh.obj")
+    ws.remove(ws.mesh_dir / "mesh.glb", ws.mesh_dir / "mesh.obj")
 
 
 def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None, depth: int,
@@ -176,13 +172,13 @@ def run(ctx) -> dict:
 
     ws, opts = ctx.workspace, ctx.options.mesh
     if opts.method == "poisson":
-        cloud = read_point_cloud(ws.root / "dense" / "fused.ply")
-        normals = _normals_of(ws.root / "dense" / "fused.ply")
+        cloud = read_point_cloud(ws.fused_path)
+        normals = _normals_of(ws.fused_path)
         vertices, faces, colors = poisson_mesh(cloud.points, normals, cloud.colors, opts.poisson_depth,
                                                opts.trim_quantile)
         core = cloud.points[core_points(cloud.points)]
         closed_vertices, closed_faces, closed_colors = closed_surface(vertices, faces, colors, support=core)
-        write_mesh(mesh_dir(ws) / "mesh_closed.ply", closed_vertices, closed_faces, closed_colors)
+        write_mesh(ws.mesh_dir / "mesh_closed.ply", closed_vertices, closed_faces, closed_colors)
         closed = bool(trimesh.Trimesh(closed_vertices, closed_faces, process=False).is_watertight)
         extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
         vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core,
@@ -192,12 +188,12 @@ def run(ctx) -> dict:
 
         _, views, _ = load_depth_views(ws)
         finite = np.concatenate([v.depth[np.isfinite(v.depth)] for v in views])
-        cloud = read_point_cloud(ws.root / "dense" / "fused.ply")
+        cloud = read_point_cloud(ws.fused_path)
         extent = float(np.linalg.norm(np.percentile(cloud.points, 99, 0) - np.percentile(cloud.points, 1, 0)))
         vertices, faces, colors = tsdf_mesh(views, opts.tsdf_voxel or extent / 256, float(np.percentile(finite, 99.5)))
     if len(faces) == 0:
         raise ReconError(f"{opts.method} meshing returned an empty mesh")
-    write_mesh(mesh_dir(ws) / "mesh.ply", vertices, faces, colors)
+    write_mesh(ws.mesh_path, vertices, faces, colors)
     tm = trimesh.Trimesh(vertices, faces, process=False)
     counts = {"vertices": len(vertices), "faces": len(faces), "watertight": bool(tm.is_watertight)}
     if opts.method == "poisson":
@@ -217,13 +213,13 @@ def _normals_of(path: Path) -> np.ndarray:
 
 def run_export(ctx) -> dict:
     ws = ctx.workspace
-    mesh = read_mesh(mesh_dir(ws) / "mesh.ply")
+    mesh = read_mesh(ws.mesh_path)
     colors = None
     if getattr(mesh.visual, "vertex_colors", None) is not None and len(mesh.visual.vertex_colors) == len(mesh.vertices):
         colors = np.asarray(mesh.visual.vertex_colors)
     out = {}
     for suffix in ("glb", "obj"):
-        path = mesh_dir(ws) / f"mesh.{suffix}"
+        path = ws.mesh_dir / f"mesh.{suffix}"
         write_mesh(path, np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
         out[suffix] = path.stat().st_size
     return {"files": ["mesh/mesh.ply", "mesh/mesh.glb", "mesh/mesh.obj", "dense/fused.ply", "sparse/0"],

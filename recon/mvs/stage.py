@@ -30,24 +30,12 @@ from recon.io.maps import read_colmap_array, write_colmap_array
 from recon.io.ply import write_ply
 
 
-def dense_dir(ws) -> Path:
-    return ws.root / "dense"
-
-
 def clear(ws) -> None:
-    ws.remove(dense_dir(ws))
+    ws.remove(ws.dense_dir)
 
 
 def clear_fusion(ws) -> None:
-    ws.remove(dense_dir(ws) / "fused.ply")
-
-
-def _depth_path(ws, name: str) -> Path:
-    return dense_dir(ws) / "stereo" / "depth_maps" / f"{name}.photometric.bin"
-
-
-def _confidence_path(ws, name: str) -> Path:
-    return dense_dir(ws) / "stereo" / "confidence" / f"{name}.ncc.bin"
+    ws.remove(ws.fused_path)
 
 
 def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray, str]:
@@ -80,24 +68,23 @@ def _model_views(ws, opts, log) -> list[tuple[int, list, dict]]:
 
     from recon.mvs.views import load_views
 
-    sparse = ws.root / "sparse"
-    if not (sparse / "0").is_dir():
-        raise ReconError(f"{sparse / '0'}: no sparse model to densify")
-    numbers = sorted(int(p.name) for p in sparse.iterdir() if p.is_dir() and p.name.isdigit())
+    if not ws.model_dir(0).is_dir():
+        raise ReconError(f"{ws.model_dir(0)}: no sparse model to densify")
+    numbers = sorted(int(p.name) for p in ws.sparse_dir.iterdir() if p.is_dir() and p.name.isdigit())
     out = []
     for m in numbers if opts.all_models else [0]:
-        rec = pycolmap.Reconstruction(str(sparse / str(m)))
+        rec = pycolmap.Reconstruction(str(ws.model_dir(m)))
         if m > 0 and rec.num_reg_images() < 3:
             log.info(f"[dense] model {m}: {rec.num_reg_images()} images, not densified")
             continue
-        views, points = load_views(rec, ws.images_dir, dense_dir(ws) / "images", opts.max_image_size)
+        views, points = load_views(rec, ws.images_dir, ws.dense_images_dir, opts.max_image_size)
         out.append((m, views, points))
     return out
 
 
 def _part_of(ws) -> dict[str, int]:
     """Image name → cluster of a cluster-split SfM run (``sparse/clusters.json``), else empty."""
-    record = read_json(ws.root / "sparse" / "clusters.json")
+    record = read_json(ws.clusters_path)
     return {name: k for k, names in enumerate(record["clusters"]) for name in names} if record else {}
 
 
@@ -105,7 +92,7 @@ def run(ctx) -> dict:
     from recon.mvs.views import scene_planes, select_sources, slanted_planes
 
     ws, opts = ctx.workspace, ctx.options.dense
-    image_dir = dense_dir(ws) / "images"
+    image_dir = ws.dense_images_dir
     models = _model_views(ws, opts, ctx.log)
     cluster = _part_of(ws)
     sweep = {"window": opts.window, "pixels_per_depth": opts.pixels_per_depth, "max_depths": opts.max_depths,
@@ -123,7 +110,7 @@ def run(ctx) -> dict:
             if not v.sources or v.depth_range[0] <= 0:
                 ctx.log.warning(f"[dense] {v.name}: no source views or sparse points; no depth map")
                 continue
-            if _depth_path(ws, v.name).exists():
+            if ws.depth_map_path(v.name).exists():
                 continue  # resumed
             srcs = []
             for s in v.sources:
@@ -136,17 +123,17 @@ def run(ctx) -> dict:
             jobs.append({"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
                          "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
                          "planesweep": sweep, "slanted": slanted, "sgbm": {"block_size": opts.block_size}})
-    write_json(dense_dir(ws) / "views.json", records)
+    write_json(ws.views_path, records)
     bar = ctx.progress(len(jobs), "depth maps")
     computed_by = {}  # depth maps of this run per method (sgbm views without a close source: plane sweep)
     for job, (depth, ncc, method) in ctx.executor.map_unordered(_depth_unit, jobs):
         computed_by[method] = computed_by.get(method, 0) + 1
-        write_colmap_array(_confidence_path(ws, job["name"]), ncc)
-        write_colmap_array(_depth_path(ws, job["name"]), np.where(np.isfinite(depth), depth, 0))  # last: marks done
+        write_colmap_array(ws.confidence_path(job["name"]), ncc)
+        write_colmap_array(ws.depth_map_path(job["name"]), np.where(np.isfinite(depth), depth, 0))  # last: marks done
         bar.update(1)
     bar.close()
-    valid = [float((read_colmap_array(_depth_path(ws, r["name"])) > 0).mean()) for r in records
-             if _depth_path(ws, r["name"]).exists()]
+    valid = [float((read_colmap_array(ws.depth_map_path(r["name"])) > 0).mean()) for r in records
+             if ws.depth_map_path(r["name"]).exists()]
     return {"views": len(records), "models": len(models), "parts": len({r["part"] for r in records}),
             "depth_maps": len(valid),
             "mean_valid_fraction": round(float(np.mean(valid)), 3) if valid else 0.0,
@@ -159,21 +146,21 @@ def load_depth_views(ws, references: list[str] | None = None):
     neighbour index lists)."""
     from recon.mvs.fusion import DepthView
 
-    record = read_json(dense_dir(ws) / "views.json")
+    record = read_json(ws.views_path)
     if record is None:
-        raise ReconError(f"{dense_dir(ws) / 'views.json'}: missing; run the dense stage first")
+        raise ReconError(f"{ws.views_path}: missing; run the dense stage first")
     if references is not None:
         wanted = set(references) | {s for v in record if v["name"] in set(references) for s in v["sources"]}
         record = [v for v in record if v["name"] in wanted]
     names, views = [], []
     for v in record:
-        path = _depth_path(ws, v["name"])
+        path = ws.depth_map_path(v["name"])
         if not path.exists():
             continue
         depth = read_colmap_array(path)
         depth = np.where(depth > 0, depth, np.inf).astype(np.float32)
-        bgr = cv2.imread(str(dense_dir(ws) / "images" / f"{Path(v['name']).stem}.png"), cv2.IMREAD_COLOR)
-        confidence = read_colmap_array(_confidence_path(ws, v["name"])) if _confidence_path(ws, v["name"]).exists() else None
+        bgr = cv2.imread(str(ws.dense_images_dir / f"{Path(v['name']).stem}.png"), cv2.IMREAD_COLOR)
+        confidence = read_colmap_array(ws.confidence_path(v["name"])) if ws.confidence_path(v["name"]).exists() else None
         views.append(DepthView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), depth, bgr[..., ::-1].copy(),
                                confidence=confidence))
         names.append(v["name"])
@@ -207,12 +194,12 @@ def run_fusion(ctx) -> dict:
     model are aligned by ICP, other models are registered onto model 0 (FPFH + RANSAC, ICP, with
     scale) and kept apart when they do not overlap it."""
     ws, opts = ctx.workspace, ctx.options.fusion
-    record = read_json(dense_dir(ws) / "views.json")
+    record = read_json(ws.views_path)
     if record is None:
-        raise ReconError(f"{dense_dir(ws) / 'views.json'}: missing; run the dense stage first")
+        raise ReconError(f"{ws.views_path}: missing; run the dense stage first")
     parts: dict[str, list[str]] = {}
     for v in record:
-        if _depth_path(ws, v["name"]).exists():
+        if ws.depth_map_path(v["name"]).exists():
             parts.setdefault(v.get("part", "0"), []).append(v["name"])
     if not parts:
         raise ReconError("no depth maps to fuse")
@@ -229,9 +216,9 @@ def run_fusion(ctx) -> dict:
         raise ReconError("fusion kept no point of model 0: its depth maps do not agree (check sparse/0)")
     merged, report = _merge_parts(clouds, opts, ctx.log)
     for m, cloud in merged.items():
-        write_ply(dense_dir(ws) / ("fused.ply" if m == 0 else f"fused_model{m}.ply"), cloud)
+        write_ply(ws.dense_dir / ("fused.ply" if m == 0 else f"fused_model{m}.ply"), cloud)
     if len(clouds) > 1:
-        write_json(dense_dir(ws) / "parts.json", report)
+        write_json(ws.dense_dir / "parts.json", report)
     main = merged[0]
     return {"points": len(main), "views": sum(map(len, parts.values())), "parts": len(clouds),
             "models_merged": sum(1 for r in report["models"].values() if r["merged"]),

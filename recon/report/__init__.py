@@ -120,7 +120,7 @@ def _sparse(ws, summary) -> tuple[str, object]:
 
     from recon.report.render import figure_png, render
 
-    model = ws.root / "sparse" / "0"
+    model = ws.model_dir(0)
     if not model.is_dir():
         return "<p>No sparse model.</p>", None
     rec = pycolmap.Reconstruction(str(model))
@@ -145,7 +145,7 @@ def _sparse(ws, summary) -> tuple[str, object]:
 
 
 def _check(ws) -> str:
-    record = read_json(ws.root / "check" / "colmap.json")
+    record = read_json(ws.check_dir / "colmap.json")
     if record is None:
         return "<p>Not run (<code>recon check-colmap WORKSPACE</code>, or <code>check_colmap = true</code>).</p>"
     from recon.check import format_table
@@ -158,13 +158,13 @@ def _depth(ws) -> str:
     from recon.io.maps import read_colmap_array
     from recon.report.render import colour_map
 
-    views = read_json(ws.root / "dense" / "views.json")
+    views = read_json(ws.views_path)
     if not views:
         return "<p>No depth maps.</p>"
     cells = []
     for v in views[:: max(1, len(views) // 8)][:8]:
-        path = ws.root / "dense" / "stereo" / "depth_maps" / f"{v['name']}.photometric.bin"
-        conf = ws.root / "dense" / "stereo" / "confidence" / f"{v['name']}.ncc.bin"
+        path = ws.depth_map_path(v["name"])
+        conf = ws.confidence_path(v["name"])
         if not path.exists():
             continue
         depth = read_colmap_array(path)
@@ -193,7 +193,7 @@ def _dense_and_mesh(ws, rec) -> tuple[str, str, tuple]:
     from recon.report.render import render
 
     cams = _cameras(rec) if rec is not None else []
-    fused = ws.root / "dense" / "fused.ply"
+    fused = ws.fused_path
     viewer = None
     if fused.exists():
         cloud = read_point_cloud(fused)
@@ -204,7 +204,7 @@ def _dense_and_mesh(ws, rec) -> tuple[str, str, tuple]:
         viewer = (cloud.points[pick], cloud.colors[pick])
     else:
         dense = "<p>No fused cloud.</p>"
-    mesh_path = ws.root / "mesh" / "mesh.ply"
+    mesh_path = ws.mesh_path
     if mesh_path.exists():
         from recon.io.ply import read_mesh
 
@@ -224,7 +224,7 @@ def _evaluation(ws, gt: Path | None) -> str:
         return "<p>No ground truth given (<code>recon report WORKSPACE --gt CAMERAS</code>).</p>"
     from recon.eval.poses import evaluate_poses, read_colmap_poses, read_gt_poses
 
-    m = evaluate_poses(read_colmap_poses(ws.root / "sparse" / "0"), read_gt_poses(gt))
+    m = evaluate_poses(read_colmap_poses(ws.model_dir(0)), read_gt_poses(gt))
     rows = [["registered", f"{m['n_registered']}/{m['n_gt']}"], ["AUC@1/5/10", f"{m['auc1']:.1f} / {m['auc5']:.1f} / {m['auc10']:.1f}"],
             ["rotation error median / max (°)", f"{m['rot_err_deg_median']:.3f} / {m['rot_err_deg_max']:.3f}"],
             ["centre error median (relative)", f"{m['pos_err_rel_median']:.4f}"]]
@@ -278,7 +278,7 @@ def build_report(ws, gt: Path | None = None) -> Path:
     body = "".join(_section(k, *parts[k]) for k in SECTIONS)
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>recon report</title><style>{STYLE}</style>"
             f"</head><body><h1>recon report</h1>{body}</body></html>")
-    out = ws.root / "report.html"
+    out = ws.report_path
     write_text(out, page)
     return out
 
@@ -289,4 +289,4 @@ def run(ctx) -> dict:
 
 
 def clear(ws) -> None:
-    ws.remove(ws.root / "report.html")
+    ws.remove(ws.report_path)

@@ -11,8 +11,8 @@ from recon import ReconError
 
 
 def _what(ws, what: str | None) -> str:
-    available = {"mesh": (ws.root / "mesh" / "mesh.ply").exists(), "dense": (ws.root / "dense" / "fused.ply").exists(),
-                 "sparse": (ws.root / "sparse" / "0").is_dir()}
+    available = {"mesh": (ws.mesh_path).exists(), "dense": (ws.fused_path).exists(),
+                 "sparse": (ws.model_dir(0)).is_dir()}
     if what is None:
         what = next((k for k in ("mesh", "dense", "sparse") if available[k]), None)
         if what is None:
@@ -31,18 +31,18 @@ def show(ws, what: str | None = None, screenshot: Path | None = None) -> str:
     from recon.report.render import frustums
 
     what = _what(ws, what)
-    rec = pycolmap.Reconstruction(str(ws.root / "sparse" / "0"))
+    rec = pycolmap.Reconstruction(str(ws.model_dir(0)))
     p = pv.Plotter(off_screen=screenshot is not None, window_size=(1280, 960))
     p.set_background("white")
     if what == "mesh":
-        mesh = read_mesh(ws.root / "mesh" / "mesh.ply")
+        mesh = read_mesh(ws.mesh_path)
         surface = pv.PolyData(np.asarray(mesh.vertices), np.c_[np.full(len(mesh.faces), 3), mesh.faces])
         surface["rgb"] = np.asarray(mesh.visual.vertex_colors)[:, :3]
         p.add_mesh(surface, scalars="rgb", rgb=True)
         extent_points = np.asarray(mesh.vertices)
     else:
         if what == "dense":
-            cloud = read_point_cloud(ws.root / "dense" / "fused.ply")
+            cloud = read_point_cloud(ws.fused_path)
             pts, cols = cloud.points, cloud.colors
         else:
             pts = np.array([q.xyz for q in rec.points3D.values()])

@@ -20,7 +20,7 @@ from recon.workspace import Workspace
 
 
 def clear(ws: Workspace) -> None:
-    ws.remove(ws.root / "sparse")
+    ws.remove(ws.sparse_dir)
 
 
 def load_input(db) -> tuple[SfmInput, list, list]:
@@ -97,7 +97,7 @@ def run(ctx) -> dict:
         bar = ctx.progress(len(images), "sfm")
         result = IncrementalMapper(data, opts, ctx.log, progress=lambda n: bar.update(1)).run()
         bar.close()
-    sparse = ws.root / "sparse"
+    sparse = ws.sparse_dir
     tmp = ws.root / ".sparse.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     stats = []
