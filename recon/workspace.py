@@ -137,6 +137,8 @@ class Workspace:
     def lock(self, command: str = "run"):
         """Hold the workspace's exclusive lock (re-entrant in this process); ``WorkspaceBusy`` at once
         when another process holds it. The lock is the kernel's (flock): a process that dies frees it."""
+        if self.root.exists() and not self.root.is_dir():
+            raise ReconError(f"{self.root}: exists and is not a folder")
         self.root.mkdir(parents=True, exist_ok=True)
         key = os.path.realpath(self.root)
         if key in _held_locks:
