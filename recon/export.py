@@ -32,7 +32,6 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
     """Write ``fmt`` of workspace ``root`` into folder ``out``; returns the files written."""
     from recon.io.colmap_model import write_reconstruction
     from recon.io.ply import PointCloud, read_mesh, write_mesh, write_ply
-
     from recon.workspace import Workspace
 
     ws, out = Workspace(root), Path(out)

@@ -11,8 +11,7 @@ from recon import ReconError
 
 
 def _what(ws, what: str | None) -> str:
-    available = {"mesh": (ws.mesh_path).exists(), "dense": (ws.fused_path).exists(),
-                 "sparse": (ws.model_dir(0)).is_dir()}
+    available = {"mesh": ws.mesh_path.exists(), "dense": ws.fused_path.exists(), "sparse": ws.model_dir(0).is_dir()}
     if what is None:
         what = next((k for k in ("mesh", "dense", "sparse") if available[k]), None)
         if what is None:
