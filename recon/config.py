@@ -16,7 +16,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from recon import OptionError
+from recon import OptionError, ReconError
 
 # The presets shipped in the package (any install: editable, wheel, Docker), or $RECON_PRESETS.
 PRESET_DIR = Path(os.environ.get("RECON_PRESETS") or str(importlib.resources.files("recon") / "pipelines"))
@@ -246,7 +246,7 @@ def _check_field(value, f: dataclasses.Field, key: str) -> None:
 
 def validate(options: RunOptions) -> RunOptions:
     """Check every option and the rules between options; raises ``OptionError`` naming the first bad one."""
-    from recon.camera import CAMERA_MODELS
+    from recon.camera import CAMERA_MODELS, parse_params
 
     if isinstance(options.ingest.camera_model, str):
         options.ingest.camera_model = options.ingest.camera_model.upper()
@@ -261,13 +261,9 @@ def validate(options: RunOptions) -> RunOptions:
     if ingest.camera_params:
         names = CAMERA_MODELS[ingest.camera_model][1]
         try:
-            values = [float(v) for v in ingest.camera_params.split(",")]
-        except ValueError:
-            raise OptionError(f"option ingest.camera_params: {ingest.camera_params!r} is not comma-separated "
-                              "numbers") from None
-        if len(values) != len(names):
-            raise OptionError(f"option ingest.camera_params: camera model {ingest.camera_model} takes "
-                              f"{len(names)} parameters ({','.join(names)}), got {len(values)}")
+            values = parse_params(ingest.camera_model, ingest.camera_params)
+        except ReconError as exc:
+            raise OptionError(f"option ingest.camera_params: {exc}") from None
         for name, value in zip(names, values):
             if name in ("f", "fx", "fy", "cx", "cy") and not value > 0:
                 raise OptionError(f"option ingest.camera_params: {name} = {value:g} must be positive")
