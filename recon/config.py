@@ -188,6 +188,7 @@ class MeshOptions:
 
     method: str = option("poisson", "meshing method", choices=("poisson", "tsdf"))
     poisson_depth: int = option(9, "poisson: octree depth", min=1, max=16)
+    poisson_threads: int = option(0, "poisson: threads (0: all cores; 1 gives the same mesh on every run)", min=0)
     trim_distance: float = option(2.0, "poisson: drop vertices farther than this many octree cells from the cloud",
                                   above=0)
     trim_quantile: float = option(0.0, "poisson: also drop vertices of the lowest density quantile", min=0, max=1)

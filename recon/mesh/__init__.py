@@ -29,9 +29,11 @@ def clear_exports(ws) -> None:
 
 
 def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None, depth: int,
-                 trim_quantile: float = 0.0):
+                 trim_quantile: float = 0.0, threads: int = 0):
     """(vertices, faces, vertex colours uint8) of the screened Poisson surface of an oriented cloud,
-    watertight unless ``trim_quantile`` > 0 drops the vertices of the lowest density quantile."""
+    watertight unless ``trim_quantile`` > 0 drops the vertices of the lowest density quantile.
+    Open3D's parallel solver is not deterministic: ``threads=1`` gives the same surface on every run,
+    0 uses all cores."""
     import open3d as o3d
 
     keep = core_points(points) & (np.linalg.norm(normals, axis=1) > 0.5)  # zero normal: no neighbours
@@ -41,7 +43,7 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
     pcd.normals = o3d.utility.Vector3dVector(normals.astype(np.float64))
     if colors is not None:
         pcd.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255)
-    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, n_threads=threads or -1)
     if trim_quantile > 0:
         densities = np.asarray(densities)
         mesh.remove_vertices_by_mask(densities < np.quantile(densities, trim_quantile))
@@ -175,7 +177,7 @@ def run(ctx) -> dict:
         cloud = read_point_cloud(ws.fused_path)
         normals = _normals_of(ws.fused_path)
         vertices, faces, colors = poisson_mesh(cloud.points, normals, cloud.colors, opts.poisson_depth,
-                                               opts.trim_quantile)
+                                               opts.trim_quantile, opts.poisson_threads)
         core = cloud.points[core_points(cloud.points)]
         closed_vertices, closed_faces, closed_colors = closed_surface(vertices, faces, colors, support=core)
         write_mesh(ws.mesh_dir / "mesh_closed.ply", closed_vertices, closed_faces, closed_colors)
