@@ -10,13 +10,10 @@ their ratio.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def perturbed_problem(model: Path, rotation_deg: float, seed: int):

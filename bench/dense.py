@@ -28,9 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from recon.synthetic.datasets import shared_datasets_dir  # noqa: E402
+from recon.synthetic.datasets import shared_datasets_dir
 
 TEMPLE_BOX = (np.array([-0.073568, 0.021728, -0.012445]), np.array([0.028855, 0.181892, 0.062736]))
 
@@ -53,7 +51,7 @@ def colmap_fusion(ws, out: Path) -> np.ndarray:
 
     from recon.io.maps import write_colmap_array
     from recon.mvs.fusion import depth_normals
-    from recon.mvs.stage import load_depth_views
+    from recon.stages.dense import load_depth_views
 
     names, views, _ = load_depth_views(ws)
     (out / "images").mkdir(parents=True)
@@ -109,13 +107,9 @@ def real(name: str, root: Path, tmp: Path, overrides=()) -> None:
     print(f"  pycolmap.stereo_fusion on our depth maps: {len(theirs)} points; ours against it at {tau:.4g}: "
           f"accuracy {vs.accuracy[0]:.3f}, completeness {vs.completeness[0]:.3f}", flush=True)
     if name == "temple_sparse_ring":
-        from recon.eval.poses import read_colmap_poses, read_gt_poses, umeyama
+        from recon.eval.poses import align_centres, read_colmap_poses, read_gt_poses
 
-        est = read_colmap_poses(ws.root / "sparse" / "0")
-        gt = read_gt_poses(base / "templeSR_par.txt")
-        common = sorted(set(est) & set(gt))
-        s, R, t = umeyama(np.array([-est[n][0].T @ est[n][1] for n in common]),
-                          np.array([-gt[n][0].T @ gt[n][1] for n in common]))
+        s, R, t = align_centres(read_colmap_poses(ws.model_dir(0)), read_gt_poses(base / "templeSR_par.txt"))
         aligned = s * cloud.points @ R.T + t
         lo, hi = TEMPLE_BOX
         margin = 0.05 * (hi - lo)
@@ -155,8 +149,8 @@ def true_pose_model(scene: Path, ws_dir: Path):
     verified matches (the dense stage needs sparse points for its sources and depth ranges)."""
     import pycolmap
 
-    from recon.synthetic.scenes import load_views
     from recon.io.database import Database
+    from recon.synthetic.scenes import load_views
 
     ws, _ = run_stages(scene / "images", ws_dir, "geometry")
     with Database(ws.database_path, readonly=True) as db:
@@ -178,15 +172,14 @@ def true_pose_model(scene: Path, ws_dir: Path):
 
 def dense_fusion_mesh(ws, overrides=()) -> dict:
     """The dense, fusion and mesh stages on a workspace's sparse/0, outside the orchestrator."""
-    from recon import mesh
     from recon.config import load_options
-    from recon.mvs import stage
     from recon.pipeline import Context
+    from recon.stages import dense, fusion, mesh
 
     ctx = Context(ws, load_options("default", list(overrides)), logging.getLogger("bench"), quiet=True)
     try:
-        stage.run(ctx)
-        counts = stage.run_fusion(ctx)
+        dense.run(ctx)
+        counts = fusion.run(ctx)
         mesh.run(ctx)
     finally:
         ctx.executor.close()
@@ -199,11 +192,11 @@ def depth_shares(ws, scene: Path) -> dict[str, float]:
     true camera by the Sim(3) of our camera centres onto the true ones, so it holds for our SfM poses."""
     import cv2
 
-    from recon.synthetic.scenes import load_views
     from recon.geometry import umeyama
     from recon.io.maps import read_pfm
     from recon.mvs.fusion import backproject
-    from recon.mvs.stage import load_depth_views
+    from recon.stages.dense import load_depth_views
+    from recon.synthetic.scenes import load_views
 
     names, views, _ = load_depth_views(ws)
     truth = {v.name: v for v in load_views(scene)}

@@ -13,14 +13,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sqlite3
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from bench.installed import compile_recon  # noqa: E402
+from bench.installed import compile_recon
 
 
 def ours(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
@@ -38,7 +35,7 @@ def ours(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
 
 
 def colmap(images: Path, work: Path, workers: int) -> tuple[float, int, int]:
-    from recon.check import extract_and_match
+    from recon.stages.check import extract_and_match
 
     db = work / "colmap.db"
     t0 = time.perf_counter()

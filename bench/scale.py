@@ -22,8 +22,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 
 def stage_time(images: Path, ws_dir: Path, until: str, executor: str, workers: int, overrides=()) -> float:
     from recon.config import load_options
@@ -52,12 +50,12 @@ def sequence_sfm(n_images: int, cluster_size: int, workers: int = 2) -> None:
     """Cluster-split SfM against the unsplit mapper, same synthetic input, same process."""
     import time
 
-    from recon.synthetic.tracks import sequence_input
     from recon.config import SfmOptions
     from recon.eval.poses import evaluate_poses
     from recon.executor import LocalExecutor
     from recon.sfm.clusters import clustered_sfm
     from recon.sfm.mapper import IncrementalMapper
+    from recon.synthetic.tracks import sequence_input
 
     data, R, t = sequence_input(n_images)
     gt = {i: (R[i], t[i]) for i in range(n_images)}

@@ -15,13 +15,10 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from bench.installed import compile_recon  # noqa: E402
+from bench.installed import compile_recon
 
 
 def images_of(dataset: Path) -> Path:
@@ -55,7 +52,7 @@ def fmt(value, spec):
 
 
 def main() -> None:
-    from recon.check import check_colmap
+    from recon.stages.check import check_colmap
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("datasets", nargs="+", type=Path)

@@ -13,16 +13,14 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import cv2
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from recon.synthetic.datasets import shared_datasets_dir  # noqa: E402
-from recon.eval.stereo import evaluate_disparity  # noqa: E402
-from recon.io.maps import read_disparity  # noqa: E402
-from recon.stereo.disparity import DisparityOptions, compute_disparity, plain_sgbm  # noqa: E402
+from recon.eval.stereo import evaluate_disparity
+from recon.io.maps import read_disparity
+from recon.stereo.disparity import DisparityOptions, compute_disparity
+from recon.synthetic.datasets import shared_datasets_dir
 
 PAIRS = [  # name, folder, left, right, GT, GT scale, recon's disparity range
     ("teddy", "stereo_teddy_cones", "teddy/im2.png", "teddy/im6.png", "teddy/disp2.pgm", 4, 64),
@@ -30,6 +28,13 @@ PAIRS = [  # name, folder, left, right, GT, GT scale, recon's disparity range
     ("tsukuba", "stereo_tsukuba", "scene1.row3.col3.ppm", "scene1.row3.col4.ppm", "truedisp.row3.col3.pgm", 16, 32),
 ]
 
+
+def plain_sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int = 64, block_size: int = 5) -> np.ndarray:
+    """OpenCV SGBM with its defaults and no post-processing: the reference we compare to."""
+    raw = cv2.StereoSGBM_create(0, num_disparities, block_size).compute(left, right)
+    d = raw.astype(np.float32) / 16
+    d[raw < 0] = np.inf
+    return d
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

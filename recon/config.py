@@ -184,7 +184,7 @@ class FusionOptions:
 
 @dataclass
 class MeshOptions:
-    """Meshing of the fused cloud (recon.mesh)."""
+    """Meshing of the fused cloud (recon.stages.mesh)."""
 
     method: str = option("poisson", "meshing method", choices=("poisson", "tsdf"))
     poisson_depth: int = option(9, "poisson: octree depth", min=1, max=16)

@@ -88,8 +88,8 @@ def _die_with_parent() -> None:
 
 def _warm_up() -> None:
     """Import what the first stages' work units need (run in each worker as it starts)."""
-    import recon.features.extract  # noqa: F401
-    import recon.ingest  # noqa: F401
+    import recon.stages.features  # noqa: F401
+    import recon.stages.ingest  # noqa: F401
 
 
 def _measured(fn: Callable, item):

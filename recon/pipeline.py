@@ -1,13 +1,14 @@
 """The orchestrator: stage order, fingerprints, skip and resume, progress, ``summary.json``.
 
-A stage is ``run(ctx) -> dict`` (counts for the summary) plus ``clear(workspace)`` that removes its
-outputs. A stage's fingerprint hashes its options, the fingerprint and output digest of the stage
-before it and, for ingest, the names, sizes and content hashes of the image files: a finished stage
+A stage (``recon.stages``) is ``run(ctx) -> dict`` (counts for the summary) plus ``clear(workspace)``
+that removes its outputs. A stage's fingerprint hashes its options, the fingerprint and output digest
+of the stage before it (side stages left out: no later stage reads the COLMAP check) and, for ingest, the names, sizes and content hashes of the image files: a finished stage
 with an unchanged fingerprint is skipped once its outputs are verified (``state.json`` holds each
 file's size and hash and each table's row count); a changed one is cleared and rerun with everything
 after it; a stage that was interrupted resumes with the same fingerprint from its last finished unit
 of work (image, pair, view). A finished stage whose outputs were damaged since runs again (resuming
-where it can); when it writes the same outputs as before, the stages after it stay valid.
+where it can); when it writes the same outputs as before, the stages after it stay valid. A stage its
+options disable (the check without ``check_colmap``) is skipped and its outputs removed.
 
 The whole run holds the workspace's exclusive lock (``Workspace.lock``).
 """
@@ -16,18 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
 import json
 import logging
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from recon import Interrupted, OptionError, __version__
 from recon.config import RunOptions, validate
 from recon.executor import Executor, make_executor, peak_rss_mb, reset_peak_rss
+from recon.stages import STAGE_NAMES, STAGES, Stage, format_counts
 from recon.workspace import Workspace, file_hash, now
 
 
@@ -70,53 +70,8 @@ class _NoProgress:
         pass
 
 
-@dataclass(frozen=True)
-class Stage:
-    """A stage: its options section and the module holding ``run(ctx) -> dict`` and ``clear(workspace)``
-    (other names where one module holds two stages), imported when the stage is first called."""
-
-    name: str
-    section: str | None  # the options section the stage reads
-    module: str
-    run_name: str = "run"
-    clear_name: str = "clear"
-    extra_fingerprint_name: str | None = None  # a function of the context: inputs the options do not say
-    outputs: tuple[str, ...] = ()  # workspace-relative files, folders or globs it writes
-    tables: tuple[str, ...] = ()  # database tables it writes
-
-    def _function(self, name: str) -> Callable:
-        return getattr(importlib.import_module(self.module), name)
-
-    def run(self, ctx: Context) -> dict:
-        return self._function(self.run_name)(ctx)
-
-    def clear(self, ws: Workspace) -> None:
-        self._function(self.clear_name)(ws)
-
-    def extra_fingerprint(self, ctx: Context):
-        return self._function(self.extra_fingerprint_name)(ctx) if self.extra_fingerprint_name else None
-
-
 # outputs verified by size only on a cache hit (hashed when written): the bulk of a dense run
 _SIZE_ONLY = ("dense/images/", "dense/stereo/")
-
-STAGES = [
-    Stage("ingest", "ingest", "recon.ingest", extra_fingerprint_name="folder_listing", outputs=("ingest.json",),
-          tables=("cameras", "images")),
-    Stage("features", "features", "recon.features.extract", tables=("keypoints", "descriptors")),
-    Stage("pairs", "pairs", "recon.features.pairs", extra_fingerprint_name="pairs_file_digest",
-          outputs=("pairs.txt",)),
-    Stage("matches", "matches", "recon.features.match", tables=("matches",)),
-    Stage("geometry", "geometry", "recon.features.verify", tables=("two_view_geometries", "cameras")),
-    Stage("sfm", "sfm", "recon.sfm.stage", outputs=("sparse",)),
-    Stage("dense", "dense", "recon.mvs.stage", outputs=("dense/views.json", "dense/images", "dense/stereo")),
-    Stage("fusion", "fusion", "recon.mvs.stage", "run_fusion", "clear_fusion",
-          outputs=("dense/fused.ply", "dense/fused_model*.ply", "dense/parts.json")),
-    Stage("mesh", "mesh", "recon.mesh", outputs=("mesh/mesh.ply", "mesh/mesh_closed.ply")),
-    Stage("export", None, "recon.mesh", "run_export", "clear_exports", outputs=("mesh/mesh.glb", "mesh/mesh.obj")),
-    Stage("report", None, "recon.report", outputs=("report.html",)),
-]
-STAGE_NAMES = [stage.name for stage in STAGES]
 
 
 def fingerprint(stage: Stage, ctx: Context, upstream: str) -> str:
@@ -223,7 +178,8 @@ def _run_locked(ctx: Context, last: int) -> dict:
     for notice in ws.notices:
         log.warning(notice)
     ws.notices.clear()
-    if any(state.get(name, {}).get("status") != "done" for name in STAGE_NAMES[: last + 1]):
+    if any(state.get(stage.name, {}).get("status") != "done" and stage.enabled(ctx.options)
+           for stage in STAGES[: last + 1]):
         ctx.executor.start()  # a stage will run: the workers start while the driver prepares it
     stages = STAGES
     if untrusted:  # nothing on disk can be vouched for: every stage starts from nothing
@@ -257,6 +213,12 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
     ws, log = ctx.workspace, ctx.log
     upstream = ""
     for index, stage in enumerate(stages):
+        if not stage.enabled(ctx.options):
+            if stage.name in state:
+                stage.clear(ws)
+                state.pop(stage.name)
+            summary["stages"][stage.name] = {"status": "skipped"}
+            continue
         fp = fingerprint(stage, ctx, upstream)
         record = state.get(stage.name)
         finished = bool(record and record["fingerprint"] == fp and record["status"] == "done")
@@ -266,7 +228,8 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
             if not reasons:
                 log.info(f"[{stage.name}] up to date (cached)")
                 summary["stages"].setdefault(stage.name, {})["status"] = "cached"
-                upstream = f"{fp}:{record['digest']}"
+                if not stage.side:
+                    upstream = f"{fp}:{record['digest']}"
                 continue
             repair = reasons
             log.warning(f"[{stage.name}] {'; '.join(reasons[:3])}{' …' if len(reasons) > 3 else ''}: running it "
@@ -275,7 +238,7 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
         elif record is None or record["fingerprint"] != fp:
             # new inputs or options: this stage and everything after it start again (a stage with no
             # record has written nothing: the state records it before it runs)
-            for later in stages[index:]:
+            for later in [stage] if stage.side else stages[index:]:
                 if later.name in state:
                     later.clear(ws)
                 state.pop(later.name, None)
@@ -317,33 +280,5 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
         log.info(f"[{stage.name}] done in {wall:.1f} s: {format_counts(counts)}")
         if repair and outputs["digest"] == record["digest"]:
             log.info(f"[{stage.name}] repaired: the same outputs as before, so the stages after it stay valid")
-        upstream = f"{fp}:{outputs['digest']}"
-
-
-def format_counts(counts: dict, number: Callable[[object], str] = str) -> str:
-    """A stage's scalar counts as ``key=value, ...`` (lists and tables left to summary.json)."""
-    return ", ".join(f"{k}={number(v)}" for k, v in counts.items() if isinstance(v, (int, float, str)))
-
-
-def workspace_info(ws: Workspace) -> list[dict]:
-    """What is in a workspace, per stage, for ``recon info``."""
-    ws.require()
-    state, summary = ws.read_state(repair=False), ws.read_summary(repair=False)
-    writing = ws.writer() is not None
-    rows = []
-    for name in STAGE_NAMES:
-        entry = summary.get("stages", {}).get(name, {})
-        status = state.get(name, {}).get("status") or entry.get("status") or "not run"
-        if status == "running" and not writing:
-            status = entry.get("status") if entry.get("status") in ("failed", "interrupted") else "interrupted"
-        rows.append(
-            {
-                "stage": name,
-                "status": status,
-                "wall_s": entry.get("wall_s"),
-                "peak_rss_mb": entry.get("peak_rss_mb"),
-                "counts": entry.get("counts", {}),
-            }
-        )
-    return rows
-
+        if not stage.side:
+            upstream = f"{fp}:{outputs['digest']}"

@@ -36,6 +36,7 @@ from pathlib import Path
 from recon import ReconError, __version__
 from recon.io import atomic
 from recon.io.database import Database
+from recon.stages import STAGE_NAMES
 
 _held_locks: dict[str, list] = {}  # real path of a workspace -> [fd, depth]: this process's exclusive locks
 
@@ -367,3 +368,27 @@ def file_hash(path: Path) -> str:
 
 def now() -> str:
     return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def workspace_info(ws: Workspace) -> list[dict]:
+    """What is in a workspace, per stage, for ``recon info``."""
+    ws.require()
+    state, summary = ws.read_state(repair=False), ws.read_summary(repair=False)
+    writing = ws.writer() is not None
+    rows = []
+    for name in STAGE_NAMES:
+        entry = summary.get("stages", {}).get(name, {})
+        status = state.get(name, {}).get("status") or entry.get("status") or "not run"
+        if status == "running" and not writing:
+            status = entry.get("status") if entry.get("status") in ("failed", "interrupted") else "interrupted"
+        rows.append(
+            {
+                "stage": name,
+                "status": status,
+                "wall_s": entry.get("wall_s"),
+                "peak_rss_mb": entry.get("peak_rss_mb"),
+                "counts": entry.get("counts", {}),
+            }
+        )
+    return rows
+

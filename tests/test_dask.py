@@ -96,10 +96,10 @@ def test_a_killed_dask_worker_loses_no_image(tmp_path):
 
 
 def test_unreachable_scheduler_is_a_clear_error():
+    import dask
+
     from recon import ReconError
     from recon.executor import make_executor
-
-    import dask
 
     # the client gives up after the connect timeout (30 s by default)
     with dask.config.set({"distributed.comm.timeouts.connect": "3s"}), pytest.raises(ReconError, match="scheduler"):

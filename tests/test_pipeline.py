@@ -237,7 +237,7 @@ def test_importing_the_pipeline_imports_no_stage_module():
     not import SfM, dense or the report), and nothing imports in a cycle."""
     code = ("import sys, recon.pipeline\n"
             "print(sorted(m for m in sys.modules if m.startswith(('recon.sfm', 'recon.mvs', 'recon.report', "
-            "'recon.mesh', 'recon.features', 'recon.ingest', 'pycolmap', 'open3d'))))")
+            "'recon.mesh', 'recon.features', 'recon.stages.', 'pycolmap', 'open3d'))))")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]"

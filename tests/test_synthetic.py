@@ -7,8 +7,8 @@ import json
 import cv2
 import numpy as np
 
-from recon.synthetic.scenes import load_views
 from recon.io.maps import read_pfm
+from recon.synthetic.scenes import load_views
 from tests.conftest import run_recon
 
 

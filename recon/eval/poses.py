@@ -41,6 +41,21 @@ def _angle_between(a, b) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1, 1))))
 
 
+def centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Camera centre of ``cam_from_world`` (R, t): C = -Rᵀ t."""
+    return -R.T @ t
+
+
+def align_centres(est: dict[str, tuple[np.ndarray, np.ndarray]],
+                  ref: dict[str, tuple[np.ndarray, np.ndarray]]) -> tuple[float, np.ndarray, np.ndarray]:
+    """The Sim(3) (s, R, t), X_ref = s R X_est + t, taking the camera centres of the images both hold
+    onto each other (Umeyama); ReconError with fewer than three in common."""
+    common = sorted(set(est) & set(ref))
+    if len(common) < 3:
+        raise ReconError(f"only {len(common)} images in common: a Sim(3) of the camera centres needs three")
+    return umeyama(np.array([centre(*est[n]) for n in common]), np.array([centre(*ref[n]) for n in common]))
+
+
 def evaluate_poses(est: dict[str, tuple[np.ndarray, np.ndarray]],
                    gt: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict:
     """``est``/``gt``: image name -> (R, t). Names present only in ``est`` are ignored."""
@@ -54,11 +69,11 @@ def evaluate_poses(est: dict[str, tuple[np.ndarray, np.ndarray]],
     Q = chordal_mean(M)
     rot_err = np.array([rotation_angle_deg(m @ Q.T) for m in M])
     # positions
-    c_est = np.stack([-est[n][0].T @ est[n][1] for n in common])
-    c_gt = np.stack([-gt[n][0].T @ gt[n][1] for n in common])
+    c_est = np.stack([centre(*est[n]) for n in common])
+    c_gt = np.stack([centre(*gt[n]) for n in common])
     s, R, t = umeyama(c_est, c_gt)
     aligned = (s * (R @ c_est.T)).T + t
-    all_gt = np.stack([-gt[n][0].T @ gt[n][1] for n in names])
+    all_gt = np.stack([centre(*gt[n]) for n in names])
     extent = np.linalg.norm(all_gt - all_gt.mean(0), axis=1).mean()
     pos_err = np.linalg.norm(aligned - c_gt, axis=1) / max(extent, 1e-12)
     # relative poses over all GT pairs

@@ -1,4 +1,4 @@
-"""SIFT extraction (OpenCV) with RootSIFT, in parallel over images, resumable per image.
+"""SIFT extraction (OpenCV) with RootSIFT (the features stage runs it per image: ``recon.stages.features``).
 
 Keypoints are stored in COLMAP's layout, in full-size image pixels with pixel centres at +0.5:
 ``x, y, a11, a12, a21, a22`` with ``[[a11, a12], [a21, a22]] = scale * [[cos θ, -sin θ], [sin θ, cos θ]]``,
@@ -8,25 +8,10 @@ scale = OpenCV's ``size / 2`` and θ OpenCV's angle in radians. Descriptors are 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-
 import cv2
 import numpy as np
 
-from recon import ReconError
 from recon.config import FeatureOptions
-from recon.io.images import ImageError, read_image, to_gray
-from recon.workspace import Workspace
-
-
-@dataclass
-class ExtractTask:
-    image_id: int
-    path: str
-    options: FeatureOptions
-    max_pixels: int
-
 
 # Below this many pixels one detect-and-compute pass is faster than detecting, capping and computing
 # descriptors in a second pass, which builds the pyramid again (temple, 0.3 MP: 0.11 against 0.135 s);
@@ -136,42 +121,3 @@ def quantise_descriptors(desc: np.ndarray, root_sift: bool) -> np.ndarray:
     else:
         d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     return np.minimum(255, np.round(512.0 * d)).astype(np.uint8)
-
-
-def extract_file(task: ExtractTask) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        rgb, _ = read_image(Path(task.path), task.max_pixels)
-    except ImageError as exc:
-        raise ReconError(f"{task.path}: {exc}") from None
-    return sift_features(to_gray(rgb), task.options)
-
-
-def clear(ws: Workspace) -> None:
-    if ws.database_path.exists():
-        with ws.database() as db:
-            db.clear_features()
-
-
-def run(ctx) -> dict:
-    ws, opts = ctx.workspace, ctx.options.features
-    root = ws.images_dir
-    with ws.database() as db:
-        images = db.images()
-        done = db.image_ids_with_features()
-        todo = [
-            ExtractTask(im.image_id, str(root / im.name), opts, ctx.options.ingest.max_image_pixels)
-            for im in images
-            if im.image_id not in done
-        ]
-        with ctx.progress(len(todo), "features") as bar:
-            for task, (kps, desc) in ctx.executor.map_unordered(extract_file, todo):
-                db.write_features(task.image_id, kps, desc)
-                bar.update()
-        counts = np.array(list(db.num_keypoints().values()))
-    return {
-        "images": len(images),
-        "extracted": len(todo),
-        "reused": len(images) - len(todo),
-        "keypoints_median": int(np.median(counts)) if len(counts) else 0,
-        "keypoints_min": int(counts.min()) if len(counts) else 0,
-    }

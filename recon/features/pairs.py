@@ -2,22 +2,17 @@
 
 ``exhaustive`` (all pairs), ``sequential`` (each image with the next ``sequential_overlap`` in name
 order, plus retrieval neighbours for loop closure), ``retrieval`` (top-k by VLAD similarity of the
-SIFT descriptors), ``pairs-file`` (a user's list, one ``name1 name2`` per line, tab-separated when
-names contain spaces) and ``auto`` (exhaustive up to ``exhaustive_limit`` images, else retrieval).
+SIFT descriptors) and ``auto`` (exhaustive up to ``exhaustive_limit`` images, else retrieval).
 """
 
 from __future__ import annotations
 
-import hashlib
 from itertools import combinations
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-from recon import ReconError
 from recon.config import PairOptions
-from recon.workspace import Workspace
 
 
 def exhaustive_pairs(n: int) -> list[tuple[int, int]]:
@@ -73,30 +68,9 @@ def retrieval_pairs(descriptor_sets: list[np.ndarray], k: int, vocab_size: int) 
     return sorted(pairs)
 
 
-def read_pairs_file(path: Path, names: list[str]) -> list[tuple[int, int]]:
-    index = {name: i for i, name in enumerate(names)}
-    if not path.is_file():
-        raise ReconError(f"pairs file {path}: not found")
-    pairs = set()
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split("\t") if "\t" in line else line.split()
-        if len(parts) != 2:
-            raise ReconError(f"pairs file {path}, line {number}: expected two image names, got {line!r}")
-        missing = [p for p in parts if p not in index]
-        if missing:
-            raise ReconError(f"pairs file {path}, line {number}: unknown image {missing[0]!r}")
-        i, j = index[parts[0]], index[parts[1]]
-        if i != j:
-            pairs.add((min(i, j), max(i, j)))
-    return sorted(pairs)
-
-
-def select_pairs(names: list[str], descriptors, opts: PairOptions) -> tuple[str, list[tuple[int, int]]]:
-    """The method used and the pairs (indices into ``names``); ``descriptors()`` loads descriptor sets."""
-    n = len(names)
+def select_pairs(n: int, descriptors, opts: PairOptions) -> tuple[str, list[tuple[int, int]]]:
+    """The method used and the pairs (indices of ``n`` images in name order); ``descriptors()`` loads the
+    descriptor sets. Not for ``pairs-file``, whose pairs the stage reads (``recon.io.pairs``)."""
     method = opts.method
     if method == "auto":
         method = "exhaustive" if n <= opts.exhaustive_limit else "retrieval"
@@ -109,26 +83,4 @@ def select_pairs(names: list[str], descriptors, opts: PairOptions) -> tuple[str,
         return method, sorted(pairs)
     if method == "retrieval":
         return method, retrieval_pairs(descriptors(), opts.retrieval_k, opts.vocab_size)
-    return method, read_pairs_file(Path(opts.pairs_file), names)  # pairs-file (recon.config.validate)
-
-
-def pairs_file_digest(ctx) -> str | None:
-    opts = ctx.options.pairs
-    if opts.method != "pairs-file" or not opts.pairs_file or not Path(opts.pairs_file).is_file():
-        return None
-    return hashlib.sha256(Path(opts.pairs_file).read_bytes()).hexdigest()
-
-
-def clear(ws: Workspace) -> None:
-    ws.remove(ws.pairs_path)
-
-
-def run(ctx) -> dict:
-    ws = ctx.workspace
-    with ws.database() as db:
-        images = db.images()
-        names = [im.name for im in images]
-        method, pairs = select_pairs(names, lambda: [db.read_descriptors(im.image_id) for im in images],
-                                     ctx.options.pairs)
-    ws.write_pairs([(names[i], names[j]) for i, j in pairs])
-    return {"method": method, "images": len(names), "pairs": len(pairs)}
+    raise ValueError(f"pair selection method {method!r}")

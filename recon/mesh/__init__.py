@@ -1,31 +1,14 @@
 """Meshing of the fused cloud: screened Poisson (Open3D) or TSDF fusion of the depth maps
-(Open3D VoxelBlockGrid), vertex colours, and the mesh and export stages.
-
-Outputs: ``mesh/mesh.ply``, the surface where the cloud supports it, and for Poisson
-``mesh/mesh_closed.ply``, a watertight, manifold surface made from Poisson's untrimmed one
-(``closed_surface``; mesh stage);
-``mesh/mesh.glb`` and ``mesh/mesh.obj`` (export stage). Trimming removes the vertices farther from
-the fused cloud than ``mesh.trim_distance`` Poisson cells (and, optionally, those of the lowest
-density quantile): Poisson closes every hole and invents surface where nothing was seen.
+(Open3D VoxelBlockGrid) with vertex colours; a watertight, manifold surface made from Poisson's
+untrimmed one (``closed_surface``); trimming to the cloud (``trim_to_cloud``): Poisson closes every
+hole and invents surface where nothing was seen.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from recon import ReconError
 from recon.camera import integer_centred
-from recon.io.ply import read_mesh, read_point_cloud, write_mesh
-
-
-def clear(ws) -> None:
-    ws.remove(ws.mesh_path, ws.mesh_dir / "mesh_closed.ply")
-
-
-def clear_exports(ws) -> None:
-    ws.remove(ws.mesh_dir / "mesh.glb", ws.mesh_dir / "mesh.obj")
 
 
 def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None, depth: int,
@@ -167,62 +150,3 @@ def tsdf_mesh(views, voxel: float, depth_max: float):
     mesh = grid.extract_triangle_mesh(weight_threshold=1.0).to_legacy()
     colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).round().astype(np.uint8)
     return np.asarray(mesh.vertices), np.asarray(mesh.triangles), colors
-
-
-def run(ctx) -> dict:
-    import trimesh
-
-    ws, opts = ctx.workspace, ctx.options.mesh
-    if opts.method == "poisson":
-        cloud = read_point_cloud(ws.fused_path)
-        normals = _normals_of(ws.fused_path)
-        vertices, faces, colors = poisson_mesh(cloud.points, normals, cloud.colors, opts.poisson_depth,
-                                               opts.trim_quantile, opts.poisson_threads)
-        core = cloud.points[core_points(cloud.points)]
-        closed_vertices, closed_faces, closed_colors = closed_surface(vertices, faces, colors, support=core)
-        write_mesh(ws.mesh_dir / "mesh_closed.ply", closed_vertices, closed_faces, closed_colors)
-        closed = bool(trimesh.Trimesh(closed_vertices, closed_faces, process=False).is_watertight)
-        extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
-        vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core,
-                                                opts.trim_distance * 1.1 * extent / 2**opts.poisson_depth)
-    else:  # tsdf
-        from recon.mvs.stage import load_depth_views
-
-        _, views, _ = load_depth_views(ws)
-        finite = np.concatenate([v.depth[np.isfinite(v.depth)] for v in views])
-        cloud = read_point_cloud(ws.fused_path)
-        extent = float(np.linalg.norm(np.percentile(cloud.points, 99, 0) - np.percentile(cloud.points, 1, 0)))
-        vertices, faces, colors = tsdf_mesh(views, opts.tsdf_voxel or extent / 256, float(np.percentile(finite, 99.5)))
-    if len(faces) == 0:
-        raise ReconError(f"{opts.method} meshing returned an empty mesh")
-    write_mesh(ws.mesh_path, vertices, faces, colors)
-    tm = trimesh.Trimesh(vertices, faces, process=False)
-    counts = {"vertices": len(vertices), "faces": len(faces), "watertight": bool(tm.is_watertight)}
-    if opts.method == "poisson":
-        counts["closed_mesh_watertight"] = closed
-    return counts
-
-
-def _normals_of(path: Path) -> np.ndarray:
-    """Per-vertex normals of a PLY written by ``write_ply``."""
-    import open3d as o3d
-
-    pcd = o3d.io.read_point_cloud(str(path))
-    if not pcd.has_normals():
-        raise ReconError(f"{path}: the fused cloud has no normals, which Poisson meshing needs")
-    return np.asarray(pcd.normals)
-
-
-def run_export(ctx) -> dict:
-    ws = ctx.workspace
-    mesh = read_mesh(ws.mesh_path)
-    colors = None
-    if getattr(mesh.visual, "vertex_colors", None) is not None and len(mesh.visual.vertex_colors) == len(mesh.vertices):
-        colors = np.asarray(mesh.visual.vertex_colors)
-    out = {}
-    for suffix in ("glb", "obj"):
-        path = ws.mesh_dir / f"mesh.{suffix}"
-        write_mesh(path, np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
-        out[suffix] = path.stat().st_size
-    return {"files": ["mesh/mesh.ply", "mesh/mesh.glb", "mesh/mesh.obj", "dense/fused.ply", "sparse/0"],
-            "bytes": out}

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from recon.camera import integer_centred
+from recon.stereo.disparity import sgbm_matcher
 
 
 @dataclass
@@ -59,6 +60,8 @@ def pair_depth(ref: np.ndarray, K_ref: np.ndarray, src: np.ndarray, K_src: np.nd
     if fb <= 0 or d_max - d_min > options.max_disparities:
         return None
     n_disp = int(max(16, np.ceil((d_max - d_min) / 16) * 16))
+    if d_min + n_disp >= (h if vertical else w):  # a search wider than the image: OpenCV fails to allocate
+        return None
     flip = shift > 0  # the source is left of (above) the reference: mirror so that the reference is left
     maps = [cv2.initUndistortRectifyMap(K, None, R, P[:, :3], size, cv2.CV_32FC1)
             for K, R, P in ((Kr, R1, P1), (Ks, R2, P2))]
@@ -69,12 +72,9 @@ def pair_depth(ref: np.ndarray, K_ref: np.ndarray, src: np.ndarray, K_src: np.nd
         return img[:, ::-1] if flip else img
 
     left, right = np.ascontiguousarray(turn(left)), np.ascontiguousarray(turn(right))
-    bs = options.block_size
-    matcher = cv2.StereoSGBM_create(
-        minDisparity=d_min, numDisparities=n_disp, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
-        disp12MaxDiff=options.lr_max_diff, uniquenessRatio=options.uniqueness,
-        speckleWindowSize=options.speckle_window, speckleRange=options.speckle_range,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    matcher = sgbm_matcher(d_min, n_disp, options.block_size, lr_max_diff=options.lr_max_diff,
+                           uniqueness=options.uniqueness, speckle_window=options.speckle_window,
+                           speckle_range=options.speckle_range)
     disparity = matcher.compute(left, right).astype(np.float32) / 16.0
     disparity[disparity < max(d_min, 0.5)] = np.nan
     # back to the rectified reference's orientation

@@ -41,7 +41,8 @@ def _fmt(v) -> str:
 
 
 def _overview(ws, summary) -> str:
-    from recon.pipeline import format_counts, workspace_info
+    from recon.stages import format_counts
+    from recon.workspace import workspace_info
 
     rows = []
     for r in workspace_info(ws):
@@ -148,7 +149,7 @@ def _check(ws) -> str:
     record = read_json(ws.check_dir / "colmap.json")
     if record is None:
         return "<p>Not run (<code>recon check-colmap WORKSPACE</code>, or <code>check_colmap = true</code>).</p>"
-    from recon.check import format_table
+    from recon.stages.check import format_table
 
     sides = tuple(s for s in ("same_matches", "full") if s in record)
     return f"<pre>{html.escape(format_table(record, sides))}</pre>"
@@ -281,12 +282,3 @@ def build_report(ws, gt: Path | None = None) -> Path:
     out = ws.report_path
     write_text(out, page)
     return out
-
-
-def run(ctx) -> dict:
-    path = build_report(ctx.workspace)
-    return {"report": str(path.name), "bytes": path.stat().st_size}
-
-
-def clear(ws) -> None:
-    ws.remove(ws.report_path)

@@ -14,7 +14,13 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from recon.camera.projection import EXTRA_PARAMS, FOCAL_PARAMS, param_map, project, unproject
+from recon.camera.projection import (
+    EXTRA_PARAMS,
+    FOCAL_PARAMS,
+    param_map,
+    project,
+    unproject,
+)
 from recon.config import SfmOptions
 from recon.io.database import TwoViewConfig
 from recon.sfm.ba import BAOptions, BAProblem, solve

@@ -41,20 +41,24 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
 
 
-def _sgbm(options: DisparityOptions, channels: int):
-    bs = options.block_size
+def sgbm_matcher(min_disparity: int, num_disparities: int, block_size: int, channels: int = 1,
+                 lr_max_diff: int = -1, uniqueness: int = 10, speckle_window: int = 100, speckle_range: int = 2,
+                 pre_filter_cap: int = 0):
+    """OpenCV's SGBM (3-way) with the usual penalties P1 = 8·c·b², P2 = 32·c·b² for ``channels`` c and
+    window b; ``lr_max_diff`` −1 turns OpenCV's left–right check off, ``pre_filter_cap`` 0 is OpenCV's
+    default. Its disparities are fixed point (× 16), −16 where unknown."""
+    bs = block_size
     return cv2.StereoSGBM_create(
-        minDisparity=options.min_disparity, numDisparities=options.num_disparities, blockSize=bs,
-        P1=8 * channels * bs * bs, P2=32 * channels * bs * bs, disp12MaxDiff=-1, uniquenessRatio=10,
-        speckleWindowSize=100, speckleRange=2, preFilterCap=63, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+        minDisparity=min_disparity, numDisparities=num_disparities, blockSize=bs, P1=8 * channels * bs * bs,
+        P2=32 * channels * bs * bs, disp12MaxDiff=lr_max_diff, preFilterCap=pre_filter_cap,
+        uniquenessRatio=uniqueness, speckleWindowSize=speckle_window, speckleRange=speckle_range,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
 
 
-def plain_sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int = 64, block_size: int = 5) -> np.ndarray:
-    """OpenCV SGBM with its defaults and no post-processing: the reference the benchmark compares to."""
-    raw = cv2.StereoSGBM_create(0, num_disparities, block_size).compute(left, right)
-    d = raw.astype(np.float32) / 16
-    d[raw < 0] = np.inf
-    return d
+def _sgbm(options: DisparityOptions, channels: int):
+    """Our own left–right check, occlusion filling and median follow (``compute_disparity``)."""
+    return sgbm_matcher(options.min_disparity, options.num_disparities, options.block_size, channels,
+                        pre_filter_cap=63)
 
 
 def _last_valid_left(d: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -30,7 +30,11 @@ from recon.io.images import write_png
 from recon.io.maps import write_pfm
 from recon.io.ply import PointCloud, write_ply
 from recon.stereo.calibrate import Calibration
-from recon.stereo.depth import depth_from_disparity, depth_uncertainty, points_from_disparity
+from recon.stereo.depth import (
+    depth_from_disparity,
+    depth_uncertainty,
+    points_from_disparity,
+)
 from recon.stereo.disparity import DisparityOptions, compute_disparity
 from recon.stereo.rectify import lines_picture, q_matrix, rectification, rectify_pair
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from recon.cli import main
 from recon.eval.compare import compare_poses
-from tests.conftest import SAMPLE
+from tests.conftest import SAMPLE, run_recon
 
 
 def ring(n: int = 12) -> dict:
@@ -93,3 +94,34 @@ def test_check_colmap_on_the_sample(pipeline_runs, capsys):
     assert all(name in table for name in side["comparison"]["rotated"])
     strict = main(["check-colmap", str(ws.root), "--only", "same-matches", "--gt", str(gt), "--strict"])
     assert strict == (3 if record["flagged"] else 0)
+
+
+def test_the_check_stage_runs_with_check_colmap_and_no_later_stage_depends_on_it(pipeline_runs, tmp_path,
+                                                                                   monkeypatch):
+    """check_colmap = true runs the check as a pipeline stage after sfm (here its same-matches side only);
+    turning it on or off reruns only the check: the dense stage after it stays cached."""
+    from recon.stages import check
+
+    real = check.check_colmap
+    monkeypatch.setattr(check, "check_colmap", lambda ws, options, log=None: real(ws, options, None,
+                                                                                  ("same_matches",), log))
+    shutil.copytree(pipeline_runs(SAMPLE, "sample").root, tmp_path / "ws")
+    cheap_dense = ["dense.method=sgbm", "dense.max_image_size=240", "dense.num_sources=2"]
+
+    def run(check_colmap: bool) -> dict:
+        ws = run_recon(SAMPLE, tmp_path / "ws", until="dense",
+                       overrides=[*cheap_dense, f"check_colmap={str(check_colmap).lower()}"])
+        return {name: entry["status"] for name, entry in ws.read_summary()["stages"].items()}
+
+    assert run(False) == {**{s: "cached" for s in ("ingest", "features", "pairs", "matches", "geometry", "sfm")},
+                          "check": "skipped", "dense": "done"}
+    assert not (tmp_path / "ws" / "check").exists()
+    status = run(True)
+    assert status["check"] == "done" and status["sfm"] == status["dense"] == "cached"
+    record = json.loads((tmp_path / "ws" / "check" / "colmap.json").read_text())
+    assert record["same_matches"]["registered"] == 16
+    counts = json.loads((tmp_path / "ws" / "summary.json").read_text())["stages"]["check"]["counts"]
+    assert counts["same_matches_registered"] == 16 and counts["flagged"] == record["flagged"]
+    status = run(False)
+    assert status["check"] == "skipped" and status["dense"] == "cached"
+    assert not (tmp_path / "ws" / "check").exists()

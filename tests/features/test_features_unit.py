@@ -4,20 +4,29 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from recon import ReconError
 from recon.config import FeatureOptions, GeometryOptions, MatchOptions
 from recon.features import pairs as pairs_mod
 from recon.features.extract import quantise_descriptors, sift_features
 from recon.features.match import (
-    BestMatches, coarse_to_fine_matches, epipole_inside, guided_matches, match_brute, match_descriptors,
-    similarities, unit_descriptors,
+    BestMatches,
+    coarse_to_fine_matches,
+    epipole_inside,
+    guided_matches,
+    match_brute,
+    match_descriptors,
+    similarities,
+    unit_descriptors,
 )
-from recon.features.verify import connected_component_sizes, max_iterations, self_calibrate_focal, verify_matches
 from recon.geometry import quat_to_rotmat, rotation_angle_deg, rotmat_to_quat, skew
+from recon.geometry.focal import self_calibrate_focal
 from recon.geometry.two_view import refine_relative_pose, refine_relative_poses
+from recon.geometry.verification import max_iterations, verify_matches
+from recon.graph import connected_component_sizes
 from recon.io.database import TwoViewConfig
-from scipy.spatial.transform import Rotation
+from recon.io.pairs import read_pairs_file
 
 
 def blobs_image(seed=0, w=320, h=240):
@@ -267,10 +276,10 @@ def test_pair_selection_methods(tmp_path):
     assert (0, 3) in seq and (0, 4) not in seq and len(seq) == 24
     f = tmp_path / "pairs.txt"
     f.write_text("# comment\n00.jpg 01.jpg\n01.jpg\t05.jpg\n05.jpg 01.jpg\n")
-    assert pairs_mod.read_pairs_file(f, names) == [(0, 1), (1, 5)]
+    assert read_pairs_file(f, names) == [(0, 1), (1, 5)]
     f.write_text("00.jpg missing.jpg\n")
     with pytest.raises(ReconError, match="line 1: unknown image 'missing.jpg'"):
-        pairs_mod.read_pairs_file(f, names)
+        read_pairs_file(f, names)
 
 
 def test_retrieval_finds_images_that_share_descriptors():

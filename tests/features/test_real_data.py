@@ -6,10 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recon.io.groundtruth import read_middlebury_par, read_strecha_folder
-from recon.io.database import TwoViewConfig
 from recon.geometry import quat_to_rotmat, rotation_angle_deg, skew
-from recon.io.database import pair_id
+from recon.io.database import TwoViewConfig, pair_id
+from recon.io.groundtruth import read_middlebury_par, read_strecha_folder
 from tests.conftest import dataset
 
 # temple's intrinsics in COLMAP's pixel convention (Middlebury's cx, cy + 0.5)

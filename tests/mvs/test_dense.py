@@ -53,9 +53,9 @@ def test_depth_maps_with_true_cameras(synthetic_scene, method, good_fraction):
     """Per view, the share of textured pixels with ground truth that are within 1 % of the true depth
     (measured: plane sweep 0.94–0.96; SGBM 0.69–0.71, its pairs 30° apart exceed its disparity range
     here), and of the pixels with a depth, at least 90 % are within 1 % (measured: 94–97 %)."""
-    from recon.synthetic.scenes import load_views
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
     from recon.mvs.sgbm import SgbmOptions, sgbm_depth
+    from recon.synthetic.scenes import load_views
 
     scene = synthetic_scene("object", 8)
     views = load_views(scene)
@@ -210,15 +210,15 @@ def test_recon_export_formats(dense_run, tmp_path, capsys):
 def test_dense_resumes_per_view(dense_run, tmp_path):
     """A depth map already on disk is not recomputed (a killed dense stage resumes per view)."""
     from recon.config import load_options
-    from recon.mvs import stage
     from recon.pipeline import Context
+    from recon.stages import dense
 
     _, ws = dense_run
     maps = sorted((ws.root / "dense" / "stereo" / "depth_maps").glob("*.bin"))
     stamps = {p: p.stat().st_mtime_ns for p in maps}
     options = load_options("default", ["dense.max_image_size=640"])
     options.workers = 1
-    stage.run(Context(ws, options, logging.getLogger("test"), quiet=True))
+    dense.run(Context(ws, options, logging.getLogger("test"), quiet=True))
     assert {p: p.stat().st_mtime_ns for p in maps} == stamps
 
 
@@ -269,9 +269,9 @@ def test_a_grazing_ground_is_swept_by_its_own_plane_family(synthetic_scene):
     """The building's ground, seen at 88° from the optical axis: fronto-parallel windows warp too
     much across views (measured 82–85 % of its pixels within 1 %); the plane family found from the
     scene's points (the ground) brings it to 95–97 %."""
-    from recon.synthetic.scenes import load_views
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
     from recon.mvs.views import DenseView, scene_planes, slanted_planes
+    from recon.synthetic.scenes import load_views
 
     scene = synthetic_scene("building", 5)
     views = load_views(scene)

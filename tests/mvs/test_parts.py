@@ -52,7 +52,7 @@ def test_separate_models_are_registered_onto_model_0_or_kept_apart(synthetic_sce
     does not overlap: model 1 joins model 0's cloud, model 2 is kept in its own frame."""
     from recon.config import FusionOptions
     from recon.io.ply import read_point_cloud
-    from recon.mvs.stage import _merge_parts
+    from recon.stages.fusion import _merge_parts
 
     scene = synthetic_scene("object", 8)
     gt = read_point_cloud(scene / "gt" / "points.ply").points

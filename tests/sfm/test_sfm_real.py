@@ -81,7 +81,13 @@ def test_our_bundle_adjustment_reaches_the_cost_of_ceres(data_dir, pipeline_runs
 
     import pycolmap
 
-    from recon.sfm.ba import BAOptions, problem_from_reconstruction, solve, total_cost, update_reconstruction
+    from recon.sfm.ba import (
+        BAOptions,
+        problem_from_reconstruction,
+        solve,
+        total_cost,
+        update_reconstruction,
+    )
     from tests.conftest import ROOT
 
     spec = importlib.util.spec_from_file_location("bench_ba", ROOT / "bench" / "bundle_adjustment.py")

@@ -219,9 +219,9 @@ def test_view_graph_split_gives_overlapping_clusters_of_bounded_size():
 
 
 def test_cluster_split_sfm_matches_the_unsplit_run():
-    from recon.synthetic.tracks import sequence_input
     from recon.executor import LocalExecutor
     from recon.sfm.clusters import clustered_sfm
+    from recon.synthetic.tracks import sequence_input
 
     data, R, t = sequence_input(36)
     gt = {i: (R[i], t[i]) for i in range(36)}

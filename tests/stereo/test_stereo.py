@@ -14,7 +14,11 @@ from recon.eval.stereo import evaluate_disparity
 from recon.io.maps import read_disparity, read_pfm
 from recon.io.ply import read_point_cloud
 from recon.stereo.calibrate import Calibration, CalibrationOptions, calibrate
-from recon.stereo.depth import depth_from_disparity, depth_uncertainty, points_from_disparity
+from recon.stereo.depth import (
+    depth_from_disparity,
+    depth_uncertainty,
+    points_from_disparity,
+)
 from recon.stereo.disparity import DisparityOptions, compute_disparity, fill_disparity
 from recon.stereo.rectify import q_matrix, rectification, rectify_pair
 from tests.conftest import dataset
@@ -172,7 +176,7 @@ def test_synthetic_pair_depth_and_cloud_match_the_truth(tmp_path, capsys):
 def test_sequence_chains_frames_by_icp(tmp_path, capsys):
     """Three pairs from a camera moving 3° at a time around the object: the ICP chain recovers the
     motion and the merged cloud is written."""
-    from recon.synthetic.scenes import look_at, stereo_pair, View
+    from recon.synthetic.scenes import View, look_at, stereo_pair
 
     B, f = 0.2, 544.0
     K = np.array([[f, 0, 320.0], [0, f, 240.0], [0, 0, 1]])

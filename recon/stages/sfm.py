@@ -10,8 +10,8 @@ import shutil
 
 import numpy as np
 
-from recon.camera.projection import from_unified, to_unified
 from recon import ReconError
+from recon.camera.projection import from_unified, to_unified
 from recon.io.atomic import fsync_folder, write_json
 from recon.io.colmap_model import write_reconstruction
 from recon.sfm.clusters import clustered_sfm
@@ -120,7 +120,7 @@ def run(ctx) -> dict:
             "cameras": {cameras[c].camera_id: from_unified(cameras[c].model_id, model.unified[c]).tolist()
                         for c in sorted({int(data.image_camera[i]) for i in model.R})},
         })
-    if result.parts and tmp.exists():  # for the dense stage's per-cluster fusion (recon.mvs.stage)
+    if result.parts and tmp.exists():  # for the dense stage's per-cluster fusion (recon.stages.fusion)
         write_json(tmp / "clusters.json", {"model": 0, "clusters": [[images[i].name for i in p] for p in result.parts]})
     unregistered = {images[i].name: reason for i, reason in result.unregistered.items()}
     for name, reason in unregistered.items():

@@ -174,3 +174,27 @@ def format_table(record: dict, sides=SIDES) -> str:
         for reason in record.get(side, {}).get("comparison", {}).get("reasons", []):
             rows.append(f"FLAG vs {names[side]}: {reason}")
     return "\n".join(rows)
+
+
+def enabled(options) -> bool:
+    return options.check_colmap
+
+
+def check_inputs(ctx) -> list:
+    """What the check depends on beyond sparse/0: COLMAP's side extracts at our processing size."""
+    return [ctx.options.features.max_image_size, ctx.options.features.max_num_features]
+
+
+def clear(ws) -> None:
+    ws.remove(ws.check_dir)
+
+
+def run(ctx) -> dict:
+    record = check_colmap(ctx.workspace, ctx.options, log=ctx.log)
+    if not ctx.quiet:
+        ctx.log.info("[check]\n" + format_table(record))
+    counts = {"flagged": record["flagged"], "recon_registered": record["recon"].get("registered")}
+    for side in SIDES:
+        if side in record:
+            counts[f"{side}_registered"] = record[side].get("registered")
+    return counts

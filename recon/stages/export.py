@@ -1,4 +1,5 @@
-"""``recon export``: a workspace's results in one format, into an output folder.
+"""The export stage (``mesh/mesh.glb`` and ``mesh/mesh.obj`` beside ``mesh/mesh.ply``) and ``recon export``:
+a workspace's results in one format, into an output folder.
 
     colmap      OUT/sparse/{cameras,images,points3D}.bin (``--text``: .txt) of ``sparse/0``
     ply         OUT/fused.ply (the dense cloud), or OUT/sparse.ply (sparse points) without a dense run
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from recon import ReconError
+from recon.io.ply import read_mesh, write_mesh
 
 FORMATS = ("colmap", "ply", "glb", "obj", "nerfstudio")
 
@@ -31,7 +33,7 @@ def _model(ws):
 def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 0) -> list[Path]:
     """Write ``fmt`` of workspace ``root`` into folder ``out``; returns the files written."""
     from recon.io.colmap_model import write_reconstruction
-    from recon.io.ply import PointCloud, read_mesh, write_mesh, write_ply
+    from recon.io.ply import PointCloud, write_ply
     from recon.workspace import Workspace
 
     ws, out = Workspace(root), Path(out)
@@ -76,3 +78,21 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
     write_transforms(out / "transforms.json", frames)
     return [out / "transforms.json"] + [out / f["file_path"] for f in frames]
 
+
+def clear(ws) -> None:
+    ws.remove(ws.mesh_dir / "mesh.glb", ws.mesh_dir / "mesh.obj")
+
+
+def run(ctx) -> dict:
+    ws = ctx.workspace
+    mesh = read_mesh(ws.mesh_path)
+    colors = None
+    if getattr(mesh.visual, "vertex_colors", None) is not None and len(mesh.visual.vertex_colors) == len(mesh.vertices):
+        colors = np.asarray(mesh.visual.vertex_colors)
+    out = {}
+    for suffix in ("glb", "obj"):
+        path = ws.mesh_dir / f"mesh.{suffix}"
+        write_mesh(path, np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
+        out[suffix] = path.stat().st_size
+    return {"files": ["mesh/mesh.ply", "mesh/mesh.glb", "mesh/mesh.obj", "dense/fused.ply", "sparse/0"],
+            "bytes": out}

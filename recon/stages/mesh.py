@@ -1,0 +1,68 @@
+"""The mesh stage: ``dense/fused.ply`` (or the depth maps, for TSDF) → ``mesh/mesh.ply``, the surface
+where the cloud supports it (Poisson trimmed to within ``mesh.trim_distance`` octree cells of the
+cloud, and optionally its lowest density quantile), and for Poisson ``mesh/mesh_closed.ply``, a
+watertight, manifold surface (``recon.mesh``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from recon import ReconError
+from recon.io.ply import read_point_cloud, write_mesh
+from recon.mesh import (
+    closed_surface,
+    core_points,
+    poisson_mesh,
+    trim_to_cloud,
+    tsdf_mesh,
+)
+
+
+def clear(ws) -> None:
+    ws.remove(ws.mesh_path, ws.mesh_dir / "mesh_closed.ply")
+
+
+def run(ctx) -> dict:
+    import trimesh
+
+    ws, opts = ctx.workspace, ctx.options.mesh
+    if opts.method == "poisson":
+        cloud = read_point_cloud(ws.fused_path)
+        normals = _normals_of(ws.fused_path)
+        vertices, faces, colors = poisson_mesh(cloud.points, normals, cloud.colors, opts.poisson_depth,
+                                               opts.trim_quantile, opts.poisson_threads)
+        core = cloud.points[core_points(cloud.points)]
+        closed_vertices, closed_faces, closed_colors = closed_surface(vertices, faces, colors, support=core)
+        write_mesh(ws.mesh_dir / "mesh_closed.ply", closed_vertices, closed_faces, closed_colors)
+        closed = bool(trimesh.Trimesh(closed_vertices, closed_faces, process=False).is_watertight)
+        extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
+        vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core,
+                                                opts.trim_distance * 1.1 * extent / 2**opts.poisson_depth)
+    else:  # tsdf
+        from recon.stages.dense import load_depth_views
+
+        _, views, _ = load_depth_views(ws)
+        finite = np.concatenate([v.depth[np.isfinite(v.depth)] for v in views])
+        cloud = read_point_cloud(ws.fused_path)
+        extent = float(np.linalg.norm(np.percentile(cloud.points, 99, 0) - np.percentile(cloud.points, 1, 0)))
+        vertices, faces, colors = tsdf_mesh(views, opts.tsdf_voxel or extent / 256, float(np.percentile(finite, 99.5)))
+    if len(faces) == 0:
+        raise ReconError(f"{opts.method} meshing returned an empty mesh")
+    write_mesh(ws.mesh_path, vertices, faces, colors)
+    tm = trimesh.Trimesh(vertices, faces, process=False)
+    counts = {"vertices": len(vertices), "faces": len(faces), "watertight": bool(tm.is_watertight)}
+    if opts.method == "poisson":
+        counts["closed_mesh_watertight"] = closed
+    return counts
+
+
+def _normals_of(path: Path) -> np.ndarray:
+    """Per-vertex normals of a PLY written by ``write_ply``."""
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(path))
+    if not pcd.has_normals():
+        raise ReconError(f"{path}: the fused cloud has no normals, which Poisson meshing needs")
+    return np.asarray(pcd.normals)
