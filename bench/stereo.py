@@ -36,6 +36,7 @@ def plain_sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int = 64, b
     d[raw < 0] = np.inf
     return d
 
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", default="census-sgm,sgbm,sgbm-wls")
