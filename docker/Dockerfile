@@ -9,7 +9,7 @@ COPY pyproject.toml constraints.txt README.md ./
 COPY recon ./recon
 RUN python -m venv /opt/recon \
  && /opt/recon/bin/pip install --no-cache-dir --upgrade pip==24.3.1 \
- && /opt/recon/bin/pip install --no-cache-dir -c constraints.txt .
+ && /opt/recon/bin/pip install --no-cache-dir -c constraints.txt ".[dask]"
 
 # Stage 2: the runtime: the virtual environment (the presets are package data), the system libraries open3d and VTK
 # load (libusb, Mesa EGL/GL for offscreen rendering), and a non-root user.

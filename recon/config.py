@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import importlib.util
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -195,6 +196,17 @@ class MeshOptions:
     tsdf_voxel: float = option(0.0, "tsdf: voxel size in model units (0: 1/256 of the cloud's extent)", min=0)
 
 
+UP_AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
+
+
+@dataclass
+class ExportOptions:
+    """The frame of the GLB and OBJ files (recon.stages.export); PLY files stay in the SfM frame."""
+
+    up: str = option("auto", "the SfM direction that becomes glTF's +Y: auto (from the cameras: perpendicular to "
+                     "their image rows), none (the SfM frame as it is) or an axis", choices=("auto", "none", *UP_AXES))
+
+
 @dataclass
 class RunOptions:
     """Everything a run needs; one section per stage, as in the preset files."""
@@ -212,12 +224,46 @@ class RunOptions:
     dense: DenseOptions = field(default_factory=DenseOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
     mesh: MeshOptions = field(default_factory=MeshOptions)
+    export: ExportOptions = field(default_factory=ExportOptions)
 
     def section(self, name: str):
         return getattr(self, name)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def describe_options(options: RunOptions, section: str | None = None) -> list[dict]:
+    """Every ``--set`` key (of one section, or all; top-level keys have no section) with its type, its
+    value in ``options``, what it may be and its help, for ``recon options``."""
+    rows = []
+    for f in dataclasses.fields(options):
+        value = getattr(options, f.name)
+        if dataclasses.is_dataclass(value):
+            if section not in (None, f.name):
+                continue
+            rows += [_describe(f"{f.name}.{g.name}", g, getattr(value, g.name)) for g in dataclasses.fields(value)]
+        elif section is None:
+            rows.append(_describe(f.name, f, value))
+    if section is not None and not rows:
+        names = [f.name for f in dataclasses.fields(options) if dataclasses.is_dataclass(getattr(options, f.name))]
+        raise OptionError(f"unknown section {section!r} (sections: {', '.join(names)})")
+    return rows
+
+
+def _describe(key: str, f: dataclasses.Field, value) -> dict:
+    meta = f.metadata
+    allowed = []
+    if meta.get("choices"):
+        allowed.append(" | ".join(map(str, meta["choices"])))
+    if meta.get("min") is not None:
+        allowed.append(f">= {meta['min']}")
+    if meta.get("above") is not None:
+        allowed.append(f"> {meta['above']}")
+    if meta.get("max") is not None:
+        allowed.append(f"<= {meta['max']}")
+    return {"key": key, "type": type(f.default).__name__, "value": value, "allowed": ", ".join(allowed),
+            "help": meta.get("help", "")}
 
 
 def _check_field(value, f: dataclasses.Field, key: str) -> None:
@@ -268,6 +314,9 @@ def validate(options: RunOptions) -> RunOptions:
         for name, value in zip(names, values):
             if name in ("f", "fx", "fy", "cx", "cy") and not value > 0:
                 raise OptionError(f"option ingest.camera_params: {name} = {value:g} must be positive")
+    if options.executor == "dask" and importlib.util.find_spec("distributed") is None:
+        raise OptionError("option executor: dask needs Dask distributed, which is not installed "
+                          "(pip install 'recon[dask]')")
     if options.scheduler and options.executor != "dask":
         raise OptionError("option scheduler: needs executor = dask (--executor dask)")
     pairs = options.pairs

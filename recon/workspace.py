@@ -130,6 +130,11 @@ class Workspace:
         return self.mesh_dir / "mesh.ply"
 
     @property
+    def transform_path(self) -> Path:
+        """The transform from the SfM frame to that of the GLB and OBJ files."""
+        return self.mesh_dir / "transform.json"
+
+    @property
     def report_path(self) -> Path:
         return self.root / "report.html"
 

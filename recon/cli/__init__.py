@@ -15,8 +15,8 @@ from recon import Interrupted, OptionError, ReconError, __version__
 
 # one module per command, in the order of ``recon --help``; each registers its parser with
 # ``set_defaults(func=...)`` (and ``imports_pycolmap=True`` where the command loads pycolmap)
-COMMAND_MODULES = ("run", "info", "evaluate", "report", "view", "export", "merge", "check", "calibrate", "stereo",
-                   "synth")
+COMMAND_MODULES = ("run", "info", "options", "evaluate", "report", "view", "export", "merge", "check", "calibrate",
+                   "stereo", "synth")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -14,7 +14,8 @@ def register(sub) -> None:
                     "reprojection error exceeds --max-view-rms, and write calibration.json, calibration.yml, "
                     "corners.png and (stereo) rectified.png into OUT.")
     cal.add_argument("images", type=Path, help="folder of chessboard images")
-    cal.add_argument("-o", "--output", type=Path, required=True, metavar="OUT")
+    cal.add_argument("-o", "--output", type=Path, required=True, metavar="OUT",
+                     help="folder for calibration.json/.yml and the pictures")
     cal.add_argument("--pattern", default="chessboard:9x6", help="chessboard:COLSxROWS inner corners "
                      "(default %(default)s)")
     cal.add_argument("--square", type=float, default=1.0, help="square size in the output units (e.g. 0.025 m)")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from recon.cli.common import add_workspace_argument
+
 
 def register(sub) -> None:
     chk = sub.add_parser(
@@ -14,7 +16,7 @@ def register(sub) -> None:
                     "sparse/0: registered images, points, track length, reprojection error, per-image rotation "
                     "and centre differences after alignment, relative-pose AUC, time and memory. Writes "
                     "WORKSPACE/check/colmap.json.")
-    chk.add_argument("workspace", type=Path)
+    add_workspace_argument(chk)
     chk.add_argument("--gt", type=Path, help="ground-truth cameras (as for `eval poses --gt`): score all sides")
     chk.add_argument("--only", choices=("same-matches", "full"), help="run one COLMAP side only")
     chk.add_argument("--strict", action="store_true",

@@ -8,6 +8,10 @@ from pathlib import Path
 from recon import ReconError
 
 
+def add_workspace_argument(parser) -> None:
+    parser.add_argument("workspace", type=Path, help="a run directory made by `recon run`")
+
+
 def read_only(path: Path):
     """The workspace at ``path`` for a command that reads it: no lock, but a note on stderr when a run is
     writing it (what is read may change under the command)."""

@@ -30,7 +30,8 @@ def register(sub) -> None:
                     "normalised per voxel as ETH3D does. Distances in the clouds' units.")
     cloud.add_argument("reconstruction", type=Path, help="PLY cloud, or a workspace (its dense/fused.ply)")
     cloud.add_argument("--gt", type=Path, required=True, help="GT point cloud or mesh (a mesh is sampled)")
-    cloud.add_argument("--tolerances", default="0.01,0.02,0.05,0.1,0.2,0.5", metavar="T1,T2,...")
+    cloud.add_argument("--tolerances", default="0.01,0.02,0.05,0.1,0.2,0.5", metavar="T1,T2,...",
+                       help="distance thresholds in the clouds' units (default %(default)s)")
     cloud.add_argument("--align", choices=("none", "icp"), default="none",
                        help="icp: coarse Sim(3) (from camera centres when --cameras/--gt-cameras are given, "
                             "else FPFH + RANSAC after a scale from the spread) refined by ICP")

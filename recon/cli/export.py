@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from recon.cli.common import read_only
+from recon.cli.common import add_workspace_argument, read_only
 from recon.stages.export import FORMATS
 
 
@@ -14,9 +14,10 @@ def register(sub) -> None:
         description="colmap: OUT/sparse/ (binary, or --text) of sparse/0; ply: OUT/fused.ply (or OUT/sparse.ply "
                     "without a dense run); glb, obj: OUT/mesh.glb|obj from mesh/mesh.ply; nerfstudio: "
                     "OUT/transforms.json with the registered images undistorted into OUT/images/.")
-    exp.add_argument("workspace", type=Path)
-    exp.add_argument("--format", required=True, choices=FORMATS)
-    exp.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_DIR")
+    add_workspace_argument(exp)
+    exp.add_argument("--format", required=True, choices=FORMATS, help="what to write (see above)")
+    exp.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_DIR",
+                     help="folder to write into (made if missing)")
     exp.add_argument("--text", action="store_true", help="colmap: text files instead of binary")
     exp.add_argument("--max-size", type=int, default=0,
                      help="nerfstudio: longest image side in pixels (default: the original size)")

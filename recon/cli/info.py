@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
-from recon.cli.common import read_only
+from recon.cli.common import add_workspace_argument, read_only
 
 
 def register(sub) -> None:
     info = sub.add_parser("info", help="what a workspace holds, per stage", description=
                           "Show each stage's status, wall time, peak memory and counts.")
-    info.add_argument("workspace", type=Path, help="a run directory made by `recon run`")
+    add_workspace_argument(info)
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
     info.set_defaults(func=command)
 

@@ -14,7 +14,8 @@ def register(sub) -> None:
                     "(Open3D), for clouds of several sub-models, runs or stereo pairs; writes the merged cloud "
                     "(in the first cloud's frame) and the transforms (OUT.json).")
     merge.add_argument("clouds", type=Path, nargs="+", help="PLY clouds (two or more)")
-    merge.add_argument("-o", "--output", type=Path, required=True, metavar="MERGED.ply")
+    merge.add_argument("-o", "--output", type=Path, required=True, metavar="MERGED.ply",
+                       help="the merged cloud; the transforms go beside it as MERGED.json")
     merge.add_argument("--voxel", type=float, help="registration voxel (default: 1/50 of the first cloud's spread)")
     merge.add_argument("--with-scale", action="store_true", help="estimate a scale per cloud (separate SfM models)")
     merge.set_defaults(func=command)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from recon.cli.common import read_only
+from recon.cli.common import add_workspace_argument, read_only
 
 
 def register(sub) -> None:
@@ -12,7 +12,7 @@ def register(sub) -> None:
                          description="A self-contained HTML page of the run: timings, images, keypoints, match "
                                      "graph, sparse model, COLMAP comparison, depth maps, cloud, mesh, evaluation "
                                      "and an interactive 3D view; no network needed to open it.")
-    rep.add_argument("workspace", type=Path)
+    add_workspace_argument(rep)
     rep.add_argument("--gt", type=Path, help="ground-truth cameras to evaluate the poses against")
     rep.set_defaults(func=command)
 

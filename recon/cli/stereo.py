@@ -15,13 +15,17 @@ def register(sub) -> None:
                     "coloured cloud through Q. Already rectified pairs need no calibration.")
     st.add_argument("left", type=Path, nargs="?", help="left image")
     st.add_argument("right", type=Path, nargs="?", help="right image")
-    st.add_argument("-o", "--output", type=Path, required=True, metavar="OUT")
+    st.add_argument("-o", "--output", type=Path, required=True, metavar="OUT",
+                    help="folder for disparity.pfm, depth, the coloured cloud and the pictures")
     st.add_argument("--sequence", nargs=2, type=Path, metavar=("LEFT_DIR", "RIGHT_DIR"),
                     help="a sequence of pairs: one result per frame and a cloud merged by ICP")
     st.add_argument("--calib", type=Path, help="calibration.json from `recon calibrate --stereo`")
-    st.add_argument("--method", choices=("census-sgm", "sgbm", "sgbm-wls"), default="census-sgm")
-    st.add_argument("--num-disparities", type=int, default=64)
-    st.add_argument("--min-disparity", type=int, default=0)
+    st.add_argument("--method", choices=("census-sgm", "sgbm", "sgbm-wls"), default="census-sgm",
+                    help="census-sgm: our census cost with SGM; sgbm: OpenCV's SGBM; sgbm-wls: SGBM with a "
+                         "WLS filter (default %(default)s)")
+    st.add_argument("--num-disparities", type=int, default=64,
+                    help="disparity search range in px, from --min-disparity (default %(default)s)")
+    st.add_argument("--min-disparity", type=int, default=0, help="smallest disparity searched, px (default 0)")
     st.add_argument("--block-size", type=int, default=5, help="SGBM window (odd)")
     st.add_argument("--no-fill", action="store_true", help="leave pixels failing the left-right check unknown")
     st.add_argument("--focal", type=float, help="rectified input without --calib: focal length (px)")

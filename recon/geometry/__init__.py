@@ -71,3 +71,48 @@ def chordal_mean(rotations: list[np.ndarray]) -> np.ndarray:
     if np.linalg.det(R) < 0:
         R = U @ np.diag([1, 1, -1]) @ Vt
     return R
+
+
+def camera_up(rotations: list[np.ndarray]) -> np.ndarray:
+    """The world's up direction (unit) seen from cameras held upright, from their ``cam_from_world``
+    rotations. Upright cameras have horizontal image x axes (rows R[0]), so up is the direction most
+    perpendicular to all of them, the eigenvector of Σ x xᵀ with the smallest eigenvalue, signed like the
+    cameras' mean up −R[1] (images have y down); unlike that mean it does not tilt with the cameras'
+    pitch. When the x axes are nearly parallel (all cameras facing one way) it is ill-posed: then the
+    mean up, made perpendicular to the mean x axis."""
+    R = np.asarray(rotations, float)
+    x, mean_up = R[:, 0], -R[:, 1].mean(axis=0)
+    values, vectors = np.linalg.eigh(x.T @ x / len(x))
+    if values[1] > 0.05:  # the x axes span a plane: the cameras look several ways
+        up = vectors[:, 0] * np.sign(vectors[:, 0] @ mean_up or 1.0)
+    else:
+        axis = x.mean(axis=0) / max(np.linalg.norm(x.mean(axis=0)), 1e-12)
+        up = mean_up - (mean_up @ axis) * axis
+    return up / max(np.linalg.norm(up), 1e-12)
+
+
+def rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``a`` onto unit vector ``b`` (a half turn when opposite)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-12:  # opposite: a half turn about any axis perpendicular to a
+        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    K = skew(v)
+    return np.eye(3) + K + K @ K / (1 + c)
+
+
+def y_up_frame(up: np.ndarray, view: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """4×4 rigid transform X' = T X into glTF's frame: ``up`` becomes +Y, ``view`` (a viewing direction,
+    e.g. a camera's optical axis) turns about Y to look along −Z as a glTF viewer's default camera does,
+    and ``centre`` goes to the origin."""
+    R = rotation_onto(up / np.linalg.norm(up), np.array([0.0, 1.0, 0.0]))
+    d = R @ np.asarray(view, float)
+    if np.hypot(d[0], d[2]) > 1e-6:  # a view straight up or down leaves the turn about Y open
+        angle = np.pi - np.arctan2(d[0], d[2])  # Ry(angle) turns d's horizontal part onto −Z
+        c, s = np.cos(angle), np.sin(angle)
+        R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]) @ R
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, -R @ np.asarray(centre, float)
+    return T

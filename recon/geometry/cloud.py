@@ -8,7 +8,7 @@ from recon.io.ply import PointCloud
 
 
 def voxel_down(cloud: PointCloud, voxel: float) -> PointCloud:
-    """One point per voxel: mean position, colour and normal; scalars averaged."""
+    """One point per voxel: mean position, colour and normal; scalars averaged (integer ones rounded)."""
     keys = np.floor(cloud.points / voxel).astype(np.int64)
     _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
@@ -24,7 +24,7 @@ def voxel_down(cloud: PointCloud, voxel: float) -> PointCloud:
         normals = mean(cloud.normals)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     colors = np.round(mean(cloud.colors)).astype(np.uint8) if cloud.colors is not None else None
-    scalars = {k: mean(v)[:, 0].astype(np.float32) for k, v in cloud.scalars.items()}
+    scalars = {k: _as_scalar(mean(v)[:, 0], v.dtype) for k, v in cloud.scalars.items()}
     return PointCloud(mean(cloud.points), colors, normals, scalars)
 
 
@@ -47,3 +47,7 @@ def concatenate(clouds: list[PointCloud]) -> PointCloud:
     return PointCloud(np.vstack([c.points for c in clouds]), stacked([c.colors for c in clouds]),
                       stacked([c.normals for c in clouds]),
                       {k: np.concatenate([c.scalars[k] for c in clouds]) for k in sorted(keys)})
+
+
+def _as_scalar(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    return np.round(values).astype(dtype) if np.issubdtype(dtype, np.integer) else values.astype(np.float32)

@@ -1,7 +1,8 @@
 """Point clouds and meshes on disk (PLY), the one place that reads and writes them.
 
 A ``PointCloud`` is positions (N×3 float64, scene units) with optional per-point colours (uint8
-RGB), normals (unit vectors) and named scalar fields (float32), written as binary little-endian PLY.
+RGB), normals (unit vectors) and named scalar fields (float32, or unsigned integers: a count), written
+as binary little-endian PLY.
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ class PointCloud:
         return len(self.points)
 
 
+_SCALAR_TYPES = {"|u1": "|u1", "<u2": "<u2", "<u4": "<u4"}  # integer scalars keep their type; others: float
+
+
 def write_ply(path: Path, cloud: PointCloud) -> None:
     n = len(cloud.points)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
@@ -33,7 +37,7 @@ def write_ply(path: Path, cloud: PointCloud) -> None:
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if cloud.colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    fields += [(name, "<f4") for name in cloud.scalars]
+    fields += [(name, _SCALAR_TYPES.get(np.asarray(values).dtype.str, "<f4")) for name, values in cloud.scalars.items()]
     rows = np.empty(n, dtype=fields)
     for i, axis in enumerate("xyz"):
         rows[axis] = cloud.points[:, i]
@@ -45,7 +49,7 @@ def write_ply(path: Path, cloud: PointCloud) -> None:
             rows[channel] = cloud.colors[:, i]
     for name, values in cloud.scalars.items():
         rows[name] = values
-    ply_type = {"<f4": "float", "u1": "uchar"}
+    ply_type = {"<f4": "float", "u1": "uchar", "|u1": "uchar", "<u2": "ushort", "<u4": "uint"}
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property {ply_type[t]} {name}" for name, t in fields]
     header += ["end_header", ""]
@@ -130,10 +134,15 @@ def read_mesh(path: Path):
 
 
 def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """PLY, OBJ or GLB by the suffix, atomically."""
+    """PLY, OBJ or GLB by the suffix, atomically, with unit vertex normals (area-weighted face normals;
+    +z at a vertex without a proper face)."""
     import trimesh
 
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colors, process=False)
+    normals = np.array(mesh.vertex_normals)  # set now, so that every exporter writes them
+    lost = np.linalg.norm(normals, axis=1) < 0.5  # a vertex of no face, or of degenerate faces only
+    normals[lost] = (0.0, 0.0, 1.0)  # glTF wants unit normals everywhere
+    mesh.vertex_normals = normals
     suffix = Path(path).suffix.lower().lstrip(".")
     if suffix not in ("ply", "obj", "glb"):
         raise ReconError(f"{path}: mesh format .{suffix} not supported (ply, obj, glb)")

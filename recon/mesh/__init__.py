@@ -26,7 +26,8 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
     pcd.normals = o3d.utility.Vector3dVector(normals.astype(np.float64))
     if colors is not None:
         pcd.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255)
-    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, n_threads=threads or -1)
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth,
+                                                                              n_threads=threads or -1)
     if trim_quantile > 0:
         densities = np.asarray(densities)
         mesh.remove_vertices_by_mask(densities < np.quantile(densities, trim_quantile))

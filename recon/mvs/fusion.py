@@ -134,6 +134,10 @@ def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOpt
         out_points.append(sum_X[keep] / n)
         out_colors.append(np.round(sum_c[keep] / n).astype(np.uint8))
         nn = sum_n[keep]
+        length = np.linalg.norm(nn, axis=1, keepdims=True)
+        # no view had a depth normal there (a neighbour without depth): the point faces the reference camera
+        towards = (-ref.R.T @ ref.t) - out_points[-1]
+        nn = np.where(length > 1e-6, nn, towards)
         out_normals.append(nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12))
         out_support.append(count[keep] + 1)
         used[r][rows, cols] = True
@@ -143,7 +147,8 @@ def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOpt
         if progress:
             progress(1)
     if not out_points:
-        return PointCloud(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3)), {"views": np.zeros(0)})
+        return PointCloud(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3)),
+                          {"views": np.zeros(0, np.uint16)})
     cloud = PointCloud(np.vstack(out_points), np.vstack(out_colors), np.vstack(out_normals).astype(np.float32),
-                       {"views": np.concatenate(out_support).astype(np.float32)})
+                       {"views": np.concatenate(out_support).astype(np.uint16)})
     return voxel_down(cloud, options.voxel_size) if options.voxel_size else cloud

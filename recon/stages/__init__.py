@@ -57,7 +57,7 @@ STAGES = [
     Stage("dense", "dense", outputs=("dense/views.json", "dense/images", "dense/stereo")),
     Stage("fusion", "fusion", outputs=("dense/fused.ply", "dense/fused_model*.ply", "dense/parts.json")),
     Stage("mesh", "mesh", outputs=("mesh/mesh.ply", "mesh/mesh_closed.ply")),
-    Stage("export", None, outputs=("mesh/mesh.glb", "mesh/mesh.obj")),
+    Stage("export", "export", outputs=("mesh/mesh.glb", "mesh/mesh.obj", "mesh/transform.json")),
     Stage("report", None, extra_fingerprint_name="side_stage_digests", outputs=("report.html",)),
 ]
 STAGE_NAMES = [stage.name for stage in STAGES]

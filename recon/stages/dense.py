@@ -1,4 +1,5 @@
-"""The dense stage (and ``recon.stages.fusion`` after it): ``sparse/N`` → undistorted views → depth maps → ``dense/fused.ply``.
+"""The dense stage: ``sparse/N`` → undistorted views → depth maps (``recon.stages.fusion`` then fuses them
+into ``dense/fused.ply``).
 
 Every SfM model is densified in its own frame; each view belongs to a part (its model, or its cluster
 of a cluster-split model, from ``sparse/clusters.json``), parts are fused separately on the executor
@@ -154,7 +155,8 @@ def load_depth_views(ws, references: list[str] | None = None):
         depth = read_colmap_array(path)
         depth = np.where(depth > 0, depth, np.inf).astype(np.float32)
         bgr = cv2.imread(str(ws.dense_images_dir / f"{Path(v['name']).stem}.png"), cv2.IMREAD_COLOR)
-        confidence = read_colmap_array(ws.confidence_path(v["name"])) if ws.confidence_path(v["name"]).exists() else None
+        has_confidence = ws.confidence_path(v["name"]).exists()
+        confidence = read_colmap_array(ws.confidence_path(v["name"])) if has_confidence else None
         views.append(DepthView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), depth, bgr[..., ::-1].copy(),
                                confidence=confidence))
         names.append(v["name"])

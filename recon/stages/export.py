@@ -3,7 +3,8 @@ a workspace's results in one format, into an output folder.
 
     colmap      OUT/sparse/{cameras,images,points3D}.bin (``--text``: .txt) of ``sparse/0``
     ply         OUT/fused.ply (the dense cloud), or OUT/sparse.ply (sparse points) without a dense run
-    glb | obj   OUT/mesh.glb | OUT/mesh.obj from ``mesh/mesh.ply`` (vertex colours)
+    glb | obj   OUT/mesh.glb | OUT/mesh.obj from ``mesh/mesh.ply``, Y up (glTF's frame, ``export.up``), with
+                vertex normals; the GLB with vertex colours (OBJ has no standard for them)
     nerfstudio  OUT/transforms.json and OUT/images/*.png: the registered images undistorted to PINHOLE
                 (longest side ≤ ``max_size`` px; 0 keeps the size), poses from ``sparse/0``
 """
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from recon import ReconError
+from recon.io.atomic import read_json, write_json
 from recon.io.ply import read_mesh, write_mesh
 
 FORMATS = ("colmap", "ply", "glb", "obj", "nerfstudio")
@@ -62,11 +64,10 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
         source = ws.mesh_path
         if not source.exists():
             raise ReconError(f"{source}: no mesh in this workspace (run the pipeline through the mesh stage)")
-        mesh = read_mesh(source)
-        colors = getattr(mesh.visual, "vertex_colors", None)
-        colors = np.asarray(colors) if colors is not None and len(colors) == len(mesh.vertices) else None
+        record = read_json(ws.transform_path)
+        T = np.array(record["T"]) if record else output_frame(ws, read_mesh(source).vertices, "auto")[0]
         target = out / f"mesh.{fmt}"
-        write_mesh(target, np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
+        _write_oriented(source, target, T)
         return [target]
     from recon.io.nerfstudio import write_transforms
     from recon.mvs.views import load_views
@@ -79,20 +80,50 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
     return [out / "transforms.json"] + [out / f["file_path"] for f in frames]
 
 
+def output_frame(ws, vertices: np.ndarray, up: str) -> tuple[np.ndarray, dict]:
+    """The 4×4 transform X_file = T X_sfm of the GLB and OBJ files, and its record: ``up`` (auto: the
+    up of the registered cameras, ``camera_up``) becomes +Y, the first camera (by name) looks along −Z, and the
+    median of the mesh's vertices is the origin; ``none`` keeps the SfM frame."""
+    from recon.config import UP_AXES
+    from recon.geometry import camera_up, y_up_frame
+
+    if up == "none":
+        return np.eye(4), {"up": up}
+    rec = _model(ws)
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    rotations = [_rotation(im) for im in images]
+    direction = camera_up(rotations) if up == "auto" else np.array(UP_AXES[up], float)
+    T = y_up_frame(direction, rotations[0][2], np.median(np.asarray(vertices), axis=0))
+    return T, {"up": up, "up_sfm": direction.tolist(), "facing": images[0].name}
+
+
+def _rotation(image) -> np.ndarray:
+    pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+    return np.asarray(pose.rotation.matrix())
+
+
+def _write_oriented(source: Path, target: Path, T: np.ndarray) -> None:
+    """``source`` (a PLY mesh in the SfM frame) as GLB or OBJ in the frame of ``T``, with vertex normals."""
+    mesh = read_mesh(source)
+    colors = getattr(mesh.visual, "vertex_colors", None)
+    colors = np.asarray(colors) if colors is not None and len(colors) == len(mesh.vertices) else None
+    vertices = np.asarray(mesh.vertices) @ T[:3, :3].T + T[:3, 3]
+    write_mesh(target, vertices, np.asarray(mesh.faces), None if target.suffix == ".obj" else colors)
+
+
 def clear(ws) -> None:
-    ws.remove(ws.mesh_dir / "mesh.glb", ws.mesh_dir / "mesh.obj")
+    ws.remove(ws.mesh_dir / "mesh.glb", ws.mesh_dir / "mesh.obj", ws.transform_path)
 
 
 def run(ctx) -> dict:
     ws = ctx.workspace
-    mesh = read_mesh(ws.mesh_path)
-    colors = None
-    if getattr(mesh.visual, "vertex_colors", None) is not None and len(mesh.visual.vertex_colors) == len(mesh.vertices):
-        colors = np.asarray(mesh.visual.vertex_colors)
+    T, record = output_frame(ws, read_mesh(ws.mesh_path).vertices, ctx.options.export.up)
+    write_json(ws.transform_path, {"convention": "X_file = T X_sfm (mesh/*.glb, mesh/*.obj; PLY files are in the "
+                                                 "SfM frame)", "T": T.tolist(), **record})
     out = {}
     for suffix in ("glb", "obj"):
         path = ws.mesh_dir / f"mesh.{suffix}"
-        write_mesh(path, np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
+        _write_oriented(ws.mesh_path, path, T)
         out[suffix] = path.stat().st_size
     return {"files": ["mesh/mesh.ply", "mesh/mesh.glb", "mesh/mesh.obj", "dense/fused.ply", "sparse/0"],
-            "bytes": out}
+            "up": ctx.options.export.up, "bytes": out}

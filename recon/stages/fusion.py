@@ -37,7 +37,8 @@ def fuse_part(task: FusionTask):
 
     names, views, neighbours = load_depth_views(Workspace(Path(task.workspace)), task.references)
     wanted = set(task.references)
-    return fuse(views, neighbours, FusionOptions(**task.options), references=[i for i, n in enumerate(names) if n in wanted])
+    references = [i for i, n in enumerate(names) if n in wanted]
+    return fuse(views, neighbours, FusionOptions(**task.options), references=references)
 
 
 def run(ctx) -> dict:

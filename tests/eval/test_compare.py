@@ -105,7 +105,8 @@ def test_the_check_stage_runs_with_check_colmap_and_no_later_stage_depends_on_it
     real = check.check_colmap
     monkeypatch.setattr(check, "check_colmap", lambda ws, options, log=None: real(ws, options, None,
                                                                                   ("same_matches",), log))
-    shutil.copytree(pipeline_runs(SAMPLE, "sample").root, tmp_path / "ws")
+    # (without what `recon check-colmap` wrote there: a skipped stage leaves a standalone check alone)
+    shutil.copytree(pipeline_runs(SAMPLE, "sample").root, tmp_path / "ws", ignore=shutil.ignore_patterns("check"))
     cheap_dense = ["dense.method=sgbm", "dense.max_image_size=240", "dense.num_sources=2"]
 
     def run(check_colmap: bool) -> dict:

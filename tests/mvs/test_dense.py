@@ -222,6 +222,36 @@ def test_dense_resumes_per_view(dense_run, tmp_path):
     assert {p: p.stat().st_mtime_ns for p in maps} == stamps
 
 
+def test_glb_and_obj_are_y_up_with_normals_and_the_fused_cloud_has_no_zero_normal(dense_run):
+    """The scene is z up and its cameras upright: the files' +Y, taken into the scene's frame (the Sim(3)
+    of our cameras onto the true ones), is within 10 degrees of +z; the GLB holds mesh.ply moved by
+    mesh/transform.json, with normals."""
+    import struct
+
+    from recon.eval.poses import align_centres, read_colmap_poses, read_gt_poses
+
+    scene, ws = dense_run
+    record = json.loads((ws.root / "mesh" / "transform.json").read_text())
+    T = np.array(record["T"])
+    assert record["up"] == "auto" and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
+    _, R, _ = align_centres(read_colmap_poses(ws.root / "sparse" / "0"), read_gt_poses(scene / "gt" / "sparse"))
+    up_in_scene = R @ (T[:3, :3].T @ [0.0, 1.0, 0.0])
+    assert np.degrees(np.arccos(np.clip(up_in_scene[2], -1, 1))) < 10
+    source = read_mesh(ws.root / "mesh" / "mesh.ply")
+    glb = read_mesh(ws.root / "mesh" / "mesh.glb")
+    assert np.allclose(np.asarray(glb.vertices), source.vertices @ T[:3, :3].T + T[:3, 3], atol=1e-4)
+    data = (ws.root / "mesh" / "mesh.glb").read_bytes()
+    gltf = json.loads(data[20:20 + struct.unpack("<I", data[12:16])[0]])
+    assert {"POSITION", "NORMAL", "COLOR_0"} <= set(gltf["meshes"][0]["primitives"][0]["attributes"])
+    obj = (ws.root / "mesh" / "mesh.obj").read_text()
+    assert "\nvn " in obj and all(len(line.split()) == 4 for line in obj.splitlines() if line.startswith("v "))
+    import open3d as o3d
+
+    fused = o3d.io.read_point_cloud(str(ws.root / "dense" / "fused.ply"))
+    assert np.linalg.norm(np.asarray(fused.normals), axis=1).min() > 0.99
+    assert b"property ushort views" in (ws.root / "dense" / "fused.ply").read_bytes()[:400]
+
+
 def test_glb_passes_the_khronos_validator(dense_run, tmp_path_factory):
     """`gltf-validator` (npm) reports no error on our GLB; skipped where node/npm or the package is unavailable."""
     import shutil
