@@ -3,12 +3,13 @@
 A stage (``recon.stages``) is ``run(ctx) -> dict`` (counts for the summary) plus ``clear(workspace)``
 that removes its outputs. A stage's fingerprint hashes its options, the fingerprint and output digest
 of the stage before it (side stages left out: no later stage reads the COLMAP check) and, for ingest,
-the names, sizes and content hashes of the image files: a finished stage with an unchanged fingerprint is skipped once its outputs are verified (``state.json`` holds each
-file's size and hash and each table's row count); a changed one is cleared and rerun with everything
-after it; a stage that was interrupted resumes with the same fingerprint from its last finished unit
-of work (image, pair, view). A finished stage whose outputs were damaged since runs again (resuming
-where it can); when it writes the same outputs as before, the stages after it stay valid. A stage its
-options disable (the check without ``check_colmap``) is skipped and its outputs removed.
+the names, sizes and content hashes of the image files: a finished stage with an unchanged fingerprint
+is skipped once its outputs are verified (``state.json`` holds each file's size and hash and each
+table's row count); a changed one is cleared and rerun with everything after it; a stage that was
+interrupted resumes with the same fingerprint from its last finished unit of work (image, pair, view).
+A finished stage whose outputs were damaged since runs again (resuming where it can); when it writes
+the same outputs as before, the stages after it stay valid. A stage its options disable (the check
+without ``check_colmap``) is skipped and its outputs removed.
 
 The whole run holds the workspace's exclusive lock (``Workspace.lock``).
 """
