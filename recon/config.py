@@ -194,6 +194,25 @@ class MeshOptions:
                                   above=0)
     trim_quantile: float = option(0.0, "poisson: also drop vertices of the lowest density quantile", min=0, max=1)
     tsdf_voxel: float = option(0.0, "tsdf: voxel size in model units (0: 1/256 of the cloud's extent)", min=0)
+    min_component: float = option(0.02, "remove connected parts with fewer faces than this share of the largest "
+                                  "(floaters); 0 keeps them all", min=0, max=1)
+
+
+@dataclass
+class TextureOptions:
+    """Texturing of the mesh (recon.mesh.texture): mesh/textured.glb, .obj, .mtl and the atlases."""
+
+    enabled: bool = option(True, "texture the mesh from the photographs")
+    target_faces: int = option(200_000, "decimate the mesh to about this many faces first (0: keep every face)",
+                               min=0)
+    atlas_size: int = option(4096, "side of a texture atlas (px); more atlases when one is full", min=256,
+                             max=16384)
+    smoothness: float = option(0.3, "weight of neighbouring faces taking the same view (fewer, larger charts)",
+                               min=0)
+    padding: int = option(2, "image pixels kept around each chart against bleeding (px)", min=0, max=64)
+    level_exposure: bool = option(True, "a gain per view and channel levelling colours across seams")
+    image_format: str = option("jpg", "atlas image format", choices=("jpg", "png"))
+    jpeg_quality: int = option(90, "jpg: quality", min=1, max=100)
 
 
 UP_AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
@@ -225,6 +244,7 @@ class RunOptions:
     fusion: FusionOptions = field(default_factory=FusionOptions)
     mesh: MeshOptions = field(default_factory=MeshOptions)
     export: ExportOptions = field(default_factory=ExportOptions)
+    texture: TextureOptions = field(default_factory=TextureOptions)
 
     def section(self, name: str):
         return getattr(self, name)

@@ -1,7 +1,8 @@
 """Meshing of the fused cloud: screened Poisson (Open3D) or TSDF fusion of the depth maps
 (Open3D VoxelBlockGrid) with vertex colours; a watertight, manifold surface made from Poisson's
 untrimmed one (``closed_surface``); trimming to the cloud (``trim_to_cloud``): Poisson closes every
-hole and invents surface where nothing was seen.
+hole and invents surface where nothing was seen; removing floating fragments; decimation. Texturing:
+``recon.mesh.texture``.
 """
 
 from __future__ import annotations
@@ -151,3 +152,45 @@ def tsdf_mesh(views, voxel: float, depth_max: float):
     mesh = grid.extract_triangle_mesh(weight_threshold=1.0).to_legacy()
     colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).round().astype(np.uint8)
     return np.asarray(mesh.vertices), np.asarray(mesh.triangles), colors
+
+
+def remove_small_components(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
+                            min_share: float) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, int]:
+    """The mesh without its edge-connected parts of fewer faces than ``min_share`` of the largest part's
+    (floating fragments), unreferenced vertices dropped; and the number of faces removed."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from recon.mesh.texture import face_adjacency
+
+    if min_share <= 0 or len(faces) == 0:
+        return vertices, faces, colors, 0
+    pairs = face_adjacency(faces)
+    graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(faces),) * 2)
+    _, part = connected_components(graph, directed=False)
+    sizes = np.bincount(part)
+    keep = sizes[part] >= min_share * sizes.max()
+    used = np.unique(faces[keep])
+    index = np.full(len(vertices), -1)
+    index[used] = np.arange(len(used))
+    return (vertices[used], index[faces[keep]], None if colors is None else colors[used],
+            int((~keep).sum()))
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
+             target_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Quadric edge-collapse decimation (Open3D) to about ``target_faces``, boundaries weighted so that
+    open edges stay; the mesh as it is when it has no more faces than that."""
+    import open3d as o3d
+
+    if target_faces <= 0 or len(faces) <= target_faces:
+        return vertices, faces, colors
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces))
+    if colors is not None:
+        mesh.vertex_colors = o3d.utility.Vector3dVector(colors[:, :3].astype(np.float64) / 255)
+    small = mesh.simplify_quadric_decimation(target_faces, boundary_weight=10.0)
+    small.remove_unreferenced_vertices()
+    out_colors = None
+    if colors is not None:
+        out_colors = (np.clip(np.asarray(small.vertex_colors), 0, 1) * 255).round().astype(np.uint8)
+    return np.asarray(small.vertices), np.asarray(small.triangles), out_colors

@@ -1,6 +1,7 @@
 """The pipeline's stages, one module each, in the order data flows:
 
-    ingest → features → pairs → matches → geometry → sfm → (check) → dense → fusion → mesh → export → report
+    ingest → features → pairs → matches → geometry → sfm → (check) → dense → fusion → mesh → export → texture
+    → report
 
 A stage module is the only code that sees the run's ``Context`` and ``Workspace``: ``run(ctx) -> dict``
 loads its inputs through the workspace, calls the core (arrays and typed objects in and out, no paths),
@@ -58,6 +59,8 @@ STAGES = [
     Stage("fusion", "fusion", outputs=("dense/fused.ply", "dense/fused_model*.ply", "dense/parts.json")),
     Stage("mesh", "mesh", outputs=("mesh/mesh.ply", "mesh/mesh_closed.ply")),
     Stage("export", "export", outputs=("mesh/mesh.glb", "mesh/mesh.obj", "mesh/transform.json")),
+    Stage("texture", "texture", outputs=("mesh/textured.glb", "mesh/textured.obj", "mesh/textured.mtl",
+                                         "mesh/textured_*"), enabled_name="enabled"),
     Stage("report", None, extra_fingerprint_name="side_stage_digests", outputs=("report.html",)),
 ]
 STAGE_NAMES = [stage.name for stage in STAGES]

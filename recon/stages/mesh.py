@@ -1,7 +1,8 @@
 """The mesh stage: ``dense/fused.ply`` (or the depth maps, for TSDF) → ``mesh/mesh.ply``, the surface
 where the cloud supports it (Poisson trimmed to within ``mesh.trim_distance`` octree cells of the
 cloud, and optionally its lowest density quantile), and for Poisson ``mesh/mesh_closed.ply``, a
-watertight, manifold surface (``recon.mesh``)."""
+watertight, manifold surface (``recon.mesh``); parts smaller than ``mesh.min_component`` of the largest
+(floating fragments) are removed."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from recon.mesh import (
     closed_surface,
     core_points,
     poisson_mesh,
+    remove_small_components,
     trim_to_cloud,
     tsdf_mesh,
 )
@@ -48,11 +50,13 @@ def run(ctx) -> dict:
         cloud = read_point_cloud(ws.fused_path)
         extent = float(np.linalg.norm(np.percentile(cloud.points, 99, 0) - np.percentile(cloud.points, 1, 0)))
         vertices, faces, colors = tsdf_mesh(views, opts.tsdf_voxel or extent / 256, float(np.percentile(finite, 99.5)))
+    vertices, faces, colors, floaters = remove_small_components(vertices, faces, colors, opts.min_component)
     if len(faces) == 0:
         raise ReconError(f"{opts.method} meshing returned an empty mesh")
     write_mesh(ws.mesh_path, vertices, faces, colors)
     tm = trimesh.Trimesh(vertices, faces, process=False)
-    counts = {"vertices": len(vertices), "faces": len(faces), "watertight": bool(tm.is_watertight)}
+    counts = {"vertices": len(vertices), "faces": len(faces), "floater_faces_removed": floaters,
+              "watertight": bool(tm.is_watertight)}
     if opts.method == "poisson":
         counts["closed_mesh_watertight"] = closed
     return counts
