@@ -89,7 +89,7 @@ def test_depth_maps_with_true_cameras(synthetic_scene, method, good_fraction):
 def dense_run(synthetic_scene, tmp_path_factory):
     """The whole pipeline on 8 views of the synthetic object (our own SfM poses)."""
     scene = synthetic_scene("object", 8)
-    ws = run_recon(scene / "images", tmp_path_factory.mktemp("dense") / "ws", until="export",
+    ws = run_recon(scene / "images", tmp_path_factory.mktemp("dense") / "ws", until="texture",
                    overrides=["dense.max_image_size=640"])
     return scene, ws
 
@@ -252,6 +252,38 @@ def test_glb_and_obj_are_y_up_with_normals_and_the_fused_cloud_has_no_zero_norma
     assert b"property ushort views" in (ws.root / "dense" / "fused.ply").read_bytes()[:400]
 
 
+def test_the_textured_mesh_looks_like_the_photographs(dense_run):
+    """textured.glb and textured.obj (read back by trimesh), rendered from our cameras, match the
+    undistorted photographs better than the full-resolution vertex-coloured mesh does (measured: 29.4
+    against 26.5 dB, SSIM 0.93 against 0.82), with 200 000 faces against 290 000."""
+    import trimesh
+
+    from recon.mesh.render import psnr, render
+
+    _, ws = dense_run
+    counts = json.loads((ws.root / "summary.json").read_text())["stages"]["texture"]["counts"]
+    assert counts["faces"] <= 200_000 < counts["decimated_from"] and counts["untextured_faces"] < 0.01 * counts["faces"]
+    T = np.array(json.loads((ws.root / "mesh" / "transform.json").read_text())["T"])
+    full = read_mesh(ws.root / "mesh" / "mesh.ply")
+    views = json.loads((ws.root / "dense" / "views.json").read_text())
+    for path in ("textured.glb", "textured.obj"):
+        mesh = trimesh.load(ws.root / "mesh" / path, force="mesh")
+        material = mesh.visual.material
+        atlas = np.asarray(material.baseColorTexture if path.endswith(".glb") else material.image)[..., :3]
+        for v in views[::3]:
+            K, R, t = np.array(v["K"]), np.array(v["R"]), np.array(v["t"])
+            photo = cv2.imread(str(ws.root / "dense" / "images" / f"{v['name'].rsplit('.', 1)[0]}.png"))[..., ::-1]
+            h, w = photo.shape[:2]
+            R_file = R @ T[:3, :3].T
+            ours, hit = render(mesh.vertices, mesh.faces, K, R_file, t - R_file @ T[:3, 3], w, h, uv=mesh.visual.uv,
+                               texture=atlas)
+            coloured, hit_c = render(full.vertices, full.faces, K, R, t, w, h,
+                                     vertex_colors=np.asarray(full.visual.vertex_colors))
+            both = hit & hit_c
+            assert both.mean() > 0.4 and ours[both].std(axis=0).min() > 20
+            assert psnr(ours, photo, both) > psnr(coloured, photo, both) + 1.5, (path, v["name"])
+
+
 def test_glb_passes_the_khronos_validator(dense_run, tmp_path_factory):
     """`gltf-validator` (npm) reports no error on our GLB; skipped where node/npm or the package is unavailable."""
     import shutil
@@ -269,10 +301,11 @@ def test_glb_passes_the_khronos_validator(dense_run, tmp_path_factory):
     script = prefix / "validate.js"
     shutil.copy(Path(__file__).with_name("gltf_validate.js"), script)
     _, ws = dense_run
-    result = subprocess.run([node, str(script), str(ws.root / "mesh" / "mesh.glb")], capture_output=True, text=True,
-                            timeout=300, cwd=prefix)
-    report = json.loads(result.stdout)
-    assert result.returncode == 0 and report["errors"] == 0, report
+    for name in ("mesh.glb", "textured.glb"):
+        result = subprocess.run([node, str(script), str(ws.root / "mesh" / name)], capture_output=True, text=True,
+                                timeout=300, cwd=prefix)
+        report = json.loads(result.stdout)
+        assert result.returncode == 0 and report["errors"] == 0 and report["warnings"] == 0, (name, report)
 
 
 def test_scene_planes_find_a_noisy_ground_and_no_copy_of_a_plane():

@@ -1,0 +1,113 @@
+"""Texturing on a plane with a known pattern: view selection, atlas, exposure levelling and the files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recon.mesh.render import psnr, render
+from recon.mesh.texture import TextureView, face_adjacency, select_views, texture_mesh
+
+
+def checker(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """RGB uint8 of a fine pattern on the plane z = 0: 2 cm checks, one colour per check."""
+    i, j = np.floor(x / 0.02).astype(int), np.floor(y / 0.02).astype(int)
+    r = (37 * i + 11 * j) % 200 + 40
+    return np.stack([r, (i + j) % 2 * 160 + 60, 255 - r], -1).astype(np.uint8)
+
+
+def look_down(centre, target=(0.0, 0.0, 0.0)):
+    from recon.synthetic.scenes import look_at
+
+    return look_at(np.asarray(centre, float), np.asarray(target, float), up=(0.0, 1.0, 0.0))
+
+
+def photograph(K, R, t, width, height, gain=1.0) -> np.ndarray:
+    """The plane z = 0 seen by a camera: the pattern where each pixel's ray meets it."""
+    cols, rows = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    rays = np.stack([cols, rows, np.ones_like(cols)], -1) @ np.linalg.inv(K).T @ R
+    centre = -R.T @ t
+    depth = -centre[2] / rays[..., 2]
+    X = centre + rays * depth[..., None]
+    return np.clip(checker(X[..., 0], X[..., 1]) * gain, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def plane():
+    n = 21  # a 1 m square of 800 faces: far coarser than the pattern
+    xs, ys = np.meshgrid(np.linspace(-0.5, 0.5, n), np.linspace(-0.5, 0.5, n))
+    vertices = np.c_[xs.ravel(), ys.ravel(), np.zeros(n * n)]
+    k = np.arange(n * n).reshape(n, n)
+    a, b, c, d = k[:-1, :-1].ravel(), k[:-1, 1:].ravel(), k[1:, 1:].ravel(), k[1:, :-1].ravel()
+    faces = np.r_[np.c_[a, b, c], np.c_[a, c, d]]
+    # faces towards +z (the cameras): the winding must give normals facing them
+    normals = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    faces[normals[:, 2] < 0] = faces[normals[:, 2] < 0][:, ::-1]
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    views = []
+    for centre, gain in (((-0.3, 0.0, 1.2), 1.0), ((0.3, 0.0, 1.2), 1.3)):  # the second one brighter
+        R, t = look_down(centre)
+        views.append(TextureView(K, R, t, photograph(K, R, t, 640, 480, gain)))
+    colors = checker(vertices[:, 0], vertices[:, 1])
+    return vertices, faces, colors, views, K
+
+
+def test_face_adjacency_and_the_smoothness_of_the_view_selection():
+    faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4], [3, 5, 4]])
+    assert sorted(map(tuple, np.sort(face_adjacency(faces), axis=1))) == [(0, 1), (1, 2), (2, 3)]
+    # a strip where views 0 and 1 alternate as the best by a little: smoothness leaves one seam at most
+    # (iterated conditional modes stops in a local minimum: here a single seam before the last face,
+    # which only view 0 sees)
+    quality = np.array([[1.0, 0.9], [0.9, 1.0], [1.0, 0.9], [0.9, 1.0], [1.0, 0.0]])
+    neighbours = np.array([[1, -1, -1], [0, 2, -1], [1, 3, -1], [2, 4, -1], [3, -1, -1]])
+    assert list(select_views(quality, neighbours, smoothness=0.0)) == [0, 1, 0, 1, 0]
+    smooth = select_views(quality, neighbours, smoothness=0.5)
+    assert np.count_nonzero(np.diff(smooth)) <= 1 and smooth[-1] == 0
+    unseen = np.array([[0.0, 0.0], [1.0, 0.5]])
+    assert list(select_views(unseen, np.array([[1, -1, -1], [0, -1, -1]]), 0.5)) == [-1, 0]
+
+
+def test_the_texture_reproduces_the_pattern_from_a_new_view(plane):
+    vertices, faces, colors, views, K = plane
+    textured = texture_mesh(vertices, faces, colors, views, atlas_size=1024)
+    assert textured.stats["untextured_faces"] == 0 and set(textured.face_view) <= {0, 1}
+    assert textured.stats["atlases"] == 1 and len(textured.uv) == len(textured.vertices)
+    assert np.all((textured.uv >= 0) & (textured.uv <= 1))
+    gains = textured.stats["gain_range"]
+    R, t = look_down((0.0, 0.2, 1.0))
+    truth = photograph(K, R, t, 640, 480)
+    ours, hit = render(textured.vertices, textured.faces, K, R, t, 640, 480, uv=textured.uv,
+                       texture=textured.atlases[0])
+    coloured, _ = render(vertices, faces, K, R, t, 640, 480, vertex_colors=colors)
+    inner = hit.copy()
+    inner[:, :40] = inner[:, -40:] = False  # away from the plane's border
+    assert inner.mean() > 0.5
+    assert psnr(ours, truth, inner) > psnr(coloured, truth, inner) + 8
+    # the two views are levelled: their gains (the smallest and the largest) are 1.3 apart
+    assert gains[1] / gains[0] == pytest.approx(1.3, rel=0.08)
+
+
+def test_textured_files_read_back_in_trimesh(plane, tmp_path):
+    import cv2
+    import trimesh
+
+    from recon.io.textured import write_textured_glb, write_textured_obj
+
+    vertices, faces, colors, views, K = plane
+    textured = texture_mesh(vertices, faces, colors, views, atlas_size=1024)
+    atlas = cv2.imencode(".png", textured.atlases[0][..., ::-1])[1].tobytes()
+    normals = np.tile([0.0, 0.0, 1.0], (len(textured.vertices), 1))
+    args = (textured.vertices, normals, textured.uv, textured.faces, textured.face_atlas, [atlas])
+    write_textured_glb(tmp_path / "t.glb", *args)
+    files = write_textured_obj(tmp_path / "t.obj", *args)
+    assert [f.name for f in files] == ["t.obj", "t.mtl", "t_0.png"]
+    for path in (tmp_path / "t.glb", tmp_path / "t.obj"):
+        mesh = trimesh.load(path, force="mesh")
+        assert len(mesh.faces) == len(faces) and mesh.visual.kind == "texture"
+        image = np.asarray(mesh.visual.material.baseColorTexture if path.suffix == ".glb"
+                           else mesh.visual.material.image)
+        assert image.shape[:2] == textured.atlases[0].shape[:2]
+        R, t = look_down((0.0, 0.0, 1.0))
+        seen, hit = render(mesh.vertices, mesh.faces, K, R, t, 320, 240, uv=mesh.visual.uv,
+                           texture=np.asarray(image)[..., :3])
+        assert hit.mean() > 0.5 and seen[hit].std(axis=0).min() > 20  # the pattern, not one colour
