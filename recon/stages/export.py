@@ -1,7 +1,9 @@
 """The export stage (``mesh/mesh.glb`` and ``mesh/mesh.obj`` beside ``mesh/mesh.ply``) and ``recon export``:
 a workspace's results in one format, into an output folder.
 
-    colmap      OUT/sparse/{cameras,images,points3D}.bin (``--text``: .txt) of ``sparse/0``
+    colmap      OUT/sparse/0/{cameras,images,points3D,...}.bin (``--text``: .txt) of ``sparse/0``, the layout
+                COLMAP, nerfstudio and 3DGS read, and OUT/images/ as the model sees them (EXIF rotation
+                applied: COLMAP ignores it)
     ply         OUT/fused.ply (the dense cloud), or OUT/sparse.ply (sparse points) without a dense run
     glb | obj   OUT/mesh.glb | OUT/mesh.obj from ``mesh/mesh.ply``, Y up (glTF's frame, ``export.up``), with
                 vertex normals; the GLB with vertex colours (OBJ has no standard for them)
@@ -46,10 +48,11 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
         rec = _model(ws)
         tmp = out / ".sparse.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
-        write_reconstruction(rec, tmp, text)
+        write_reconstruction(rec, tmp / "0", text)
         shutil.rmtree(out / "sparse", ignore_errors=True)
         tmp.rename(out / "sparse")
-        return sorted((out / "sparse").iterdir())
+        images = [_export_image(ws.images_dir / im.name, out / "images" / im.name) for im in rec.images.values()]
+        return sorted((out / "sparse" / "0").iterdir()) + sorted(images)
     if fmt == "ply":
         fused = ws.fused_path
         if fused.exists():
@@ -78,6 +81,22 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
                "width": v.width, "height": v.height} for v in views]
     write_transforms(out / "transforms.json", frames)
     return [out / "transforms.json"] + [out / f["file_path"] for f in frames]
+
+
+def _export_image(source: Path, target: Path) -> Path:
+    """An image as the model sees it: the file itself, or, where EXIF rotates it (ingest applies the
+    rotation, COLMAP does not), its rotated pixels under the same name (JPEG at quality 95)."""
+    import cv2
+
+    from recon.io.images import read_image
+
+    rgb, info = read_image(source, 1 << 31)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if info.orientation == 1:
+        shutil.copyfile(source, target)
+    elif not cv2.imwrite(str(target), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95]):
+        raise ReconError(f"{target}: cannot write the rotated image")
+    return target
 
 
 def output_frame(ws, vertices: np.ndarray, up: str) -> tuple[np.ndarray, dict]:

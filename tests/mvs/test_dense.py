@@ -183,8 +183,11 @@ def test_recon_export_formats(dense_run, tmp_path, capsys):
     for fmt in ("colmap", "ply", "glb", "obj", "nerfstudio"):
         assert main(["export", str(ws.root), "--format", fmt, "-o", str(tmp_path / fmt)]) == 0
     ours = pycolmap.Reconstruction(str(ws.root / "sparse" / "0"))
-    exported = pycolmap.Reconstruction(str(tmp_path / "colmap" / "sparse"))
+    exported = pycolmap.Reconstruction(str(tmp_path / "colmap" / "sparse" / "0"))
     assert exported.num_reg_images() == ours.num_reg_images() and exported.num_points3D() == ours.num_points3D()
+    for image in exported.images.values():  # the images beside it, at the size of their camera
+        size = cv2.imread(str(tmp_path / "colmap" / "images" / image.name)).shape[:2]
+        assert size == (exported.cameras[image.camera_id].height, exported.cameras[image.camera_id].width)
     assert len(read_point_cloud(tmp_path / "ply" / "fused.ply").points) == len(
         read_point_cloud(ws.root / "dense" / "fused.ply").points)
     for fmt in ("glb", "obj"):
