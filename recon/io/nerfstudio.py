@@ -26,9 +26,10 @@ def camera_to_world_opengl(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return c2w
 
 
-def write_transforms(path: Path, frames: list[dict]) -> None:
+def write_transforms(path: Path, frames: list[dict], ply_file_path: str | None = None) -> None:
     """``frames``: dicts with ``file_path`` (relative to ``path``'s folder), ``K`` (3×3), ``R``, ``t``,
-    ``width`` and ``height``."""
+    ``width``, ``height`` and ``colmap_im_id`` (the image's id in the model); ``ply_file_path``: the sparse
+    points (relative), which nerfstudio's splatfacto starts from."""
     out = []
     for f in frames:
         K = np.asarray(f["K"])
@@ -36,10 +37,11 @@ def write_transforms(path: Path, frames: list[dict]) -> None:
             "file_path": f["file_path"],
             "transform_matrix": camera_to_world_opengl(np.asarray(f["R"]), np.asarray(f["t"])).tolist(),
             "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
-            "w": int(f["width"]), "h": int(f["height"]),
+            "w": int(f["width"]), "h": int(f["height"]), "colmap_im_id": int(f["colmap_im_id"]),
         })
     write_json(Path(path), {
         "camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
         "applied_transform": np.eye(4)[:3].tolist(),
+        **({"ply_file_path": ply_file_path} if ply_file_path else {}),
         "frames": out,
     })

@@ -8,7 +8,8 @@ a workspace's results in one format, into an output folder.
     glb | obj   OUT/mesh.glb | OUT/mesh.obj from ``mesh/mesh.ply``, Y up (glTF's frame, ``export.up``), with
                 vertex normals; the GLB with vertex colours (OBJ has no standard for them)
     nerfstudio  OUT/transforms.json and OUT/images/*.png: the registered images undistorted to PINHOLE
-                (longest side ≤ ``max_size`` px; 0 keeps the size), poses from ``sparse/0``
+                (longest side ≤ ``max_size`` px; 0 keeps the size), poses from ``sparse/0``, and the sparse
+                points OUT/sparse_pc.ply (``ply_file_path``)
 """
 
 from __future__ import annotations
@@ -77,10 +78,14 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
 
     rec = _model(ws)
     views, _ = load_views(rec, ws.images_dir, out / "images", max_size)
+    ids = {im.name: image_id for image_id, im in rec.images.items()}
     frames = [{"file_path": f"images/{Path(v.name).stem}.png", "K": v.K, "R": v.R, "t": v.t,
-               "width": v.width, "height": v.height} for v in views]
-    write_transforms(out / "transforms.json", frames)
-    return [out / "transforms.json"] + [out / f["file_path"] for f in frames]
+               "width": v.width, "height": v.height, "colmap_im_id": ids[v.name]} for v in views]
+    points = list(rec.points3D.values())
+    write_ply(out / "sparse_pc.ply", PointCloud(np.array([p.xyz for p in points]),
+                                                np.array([p.color for p in points], np.uint8)))
+    write_transforms(out / "transforms.json", frames, "sparse_pc.ply")
+    return [out / "transforms.json", out / "sparse_pc.ply"] + [out / f["file_path"] for f in frames]
 
 
 def _export_image(source: Path, target: Path) -> Path:

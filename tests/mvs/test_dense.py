@@ -195,6 +195,7 @@ def test_recon_export_formats(dense_run, tmp_path, capsys):
     # nerfstudio: OpenGL camera-to-world — the centre, and −z looking along the camera's +z
     record = json.loads((tmp_path / "nerfstudio" / "transforms.json").read_text())
     assert len(record["frames"]) == ours.num_reg_images()
+    assert len(read_point_cloud(tmp_path / "nerfstudio" / record["ply_file_path"])) == ours.num_points3D()
     by_name = {im.name.rsplit(".", 1)[0]: im for im in ours.images.values()}
     for frame in record["frames"]:
         image = by_name[frame["file_path"][len("images/"):-len(".png")]]
@@ -208,6 +209,7 @@ def test_recon_export_formats(dense_run, tmp_path, capsys):
         assert png.shape[:2] == (frame["h"], frame["w"])
         camera = ours.cameras[image.camera_id]
         assert frame["fl_x"] == pytest.approx(camera.focal_length_x)
+        assert ours.images[frame["colmap_im_id"]].name == image.name
 
 
 def test_dense_resumes_per_view(dense_run, tmp_path):
