@@ -47,15 +47,16 @@ def test_rerun_skips_finished_stages(tmp_path):
     run_recon(imgs, tmp_path / "ws", workers=1, until=None, overrides=small)
     second = summary(tmp_path / "ws")
     for stage in ("ingest", "features", "pairs", "matches", "geometry", "sfm", "dense", "fusion", "mesh", "export",
-                  "report"):
+                  "texture", "report"):
         assert first[stage]["status"] == "done"
         assert second[stage]["status"] == "cached"
+    assert first["check"]["status"] == second["check"]["status"] == "skipped"
     # an output deleted by hand: its stage runs again; it writes the same cloud, so the stages after it
     # stay valid (tests/test_faults.py: damaged outputs)
     (tmp_path / "ws" / "dense" / "fused.ply").unlink()
     run_recon(imgs, tmp_path / "ws", workers=1, until=None, overrides=small)
     third = summary(tmp_path / "ws")
-    assert [third[s]["status"] for s in ("sfm", "dense", "mesh", "export", "report")] == ["cached"] * 5
+    assert [third[s]["status"] for s in ("sfm", "dense", "mesh", "export", "texture", "report")] == ["cached"] * 6
     assert third["fusion"]["status"] == "done" and third["fusion"]["repaired"] == ["dense/fused.ply is missing"]
     assert (tmp_path / "ws" / "dense" / "fused.ply").exists()
 
@@ -200,6 +201,8 @@ def test_info_lists_every_stage(tmp_path):
     assert rows["sfm"]["status"] == "done" and (tmp_path / "ws" / "sparse" / "0").is_dir()
     assert rows["dense"]["status"] == "done" and (tmp_path / "ws" / "dense" / "fused.ply").exists()
     assert rows["export"]["status"] == "done" and (tmp_path / "ws" / "mesh" / "mesh.glb").exists()
+    assert rows["texture"]["status"] == "done" and (tmp_path / "ws" / "mesh" / "textured.glb").exists()
+    assert rows["check"]["status"] == "skipped"
     assert rows["report"]["status"] == "done" and (tmp_path / "ws" / "report.html").exists()
     assert (tmp_path / "ws" / "log.txt").read_text().count("[features]") >= 1
 
