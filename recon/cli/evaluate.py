@@ -62,6 +62,8 @@ def register(sub) -> None:
                     help="evaluate only where this mask image is white (e.g. Middlebury nonocc.png)")
     st.add_argument("--missing", choices=("bad", "skip"), default="bad",
                     help="pixels without an estimate count as errors (bad, default) or are left out (skip)")
+    st.add_argument("--json", action="store_true", help="print one JSON object")
+    st.set_defaults(func=stereo_command)
 
 
 def poses_command(args) -> int:

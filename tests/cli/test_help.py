@@ -23,8 +23,17 @@ def arguments_without_help(parser: argparse.ArgumentParser, path: str = "recon")
     return missing
 
 
-def test_every_argument_of_every_command_has_help():
-    assert arguments_without_help(build_parser()) == []
+def commands_without_function(parser: argparse.ArgumentParser, path: str = "recon") -> list[str]:
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        return [] if "func" in parser._defaults else [path]
+    return [m for s in subs for name, sub in s.choices.items() for m in commands_without_function(sub, f"{path} {name}")]
+
+
+def test_every_argument_of_every_command_has_help_and_every_command_runs_something():
+    parser = build_parser()
+    assert arguments_without_help(parser) == []
+    assert commands_without_function(parser) == []
 
 
 def test_recon_options_lists_every_key_with_its_meaning(capsys):
