@@ -331,12 +331,19 @@ class Workspace:
 
 
 def _holder(fd: int) -> str:
-    """The lock holder's record, as text."""
-    try:
-        info = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
-    except (OSError, ValueError):
-        info = {}
-    if "pid" not in info:
+    """The lock holder's record, as text. A holder writes it just after taking the lock: an empty or
+    half-written record is read again for up to half a second."""
+    import time
+
+    for _ in range(25):
+        try:
+            info = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
+        except (OSError, ValueError):
+            info = {}
+        if "pid" in info:
+            break
+        time.sleep(0.02)
+    else:
         return "another process"
     return f"pid {info['pid']} (recon {info.get('command', 'run')}, started {info.get('started', '?')})"
 

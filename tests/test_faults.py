@@ -266,7 +266,7 @@ def test_a_moved_image_folder_is_re_pointed_when_its_files_are_the_same(images, 
     shutil.copytree(images, moved)  # a copy: same names and contents, other times
     result = recon("run", "--images", moved, "-o", ws, *SMALL)
     assert result.returncode == 0, result.stderr
-    assert set(statuses(ws).values()) == {"cached"}
+    assert set(statuses(ws).values()) == {"cached", "skipped"} and statuses(ws)["check"] == "skipped"
     assert json.loads((ws / "workspace.json").read_text())["images_dir"] == str(moved.resolve())
     assert "image folder moved" in (ws / "log.txt").read_text()
     assert recon("run", "-o", ws, *SMALL).returncode == 0  # the folder is remembered
