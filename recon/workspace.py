@@ -386,7 +386,7 @@ def workspace_info(ws: Workspace) -> list[dict]:
     """What is in a workspace, per stage, for ``recon info``."""
     ws.require()
     state, summary = ws.read_state(repair=False), ws.read_summary(repair=False)
-    writing = ws.writer() is not None
+    writing = ws.writer() is not None or os.path.realpath(ws.root) in _held_locks  # another process, or this one
     rows = []
     for name in STAGE_NAMES:
         entry = summary.get("stages", {}).get(name, {})

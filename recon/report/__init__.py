@@ -47,7 +47,8 @@ def _overview(ws, summary) -> str:
     rows = []
     for r in workspace_info(ws):
         counts = format_counts(r["counts"], _fmt)
-        rows.append([r["stage"], r["status"], _fmt(r["wall_s"]), _fmt(r["peak_rss_mb"]), counts])
+        status = "writing this page" if r["stage"] == "report" and r["status"] == "running" else r["status"]
+        rows.append([r["stage"], status, _fmt(r["wall_s"]), _fmt(r["peak_rss_mb"]), counts])
     meta = read_json(ws.meta_path) or {}
     return (f"<p>Images: {html.escape(str(meta.get('images_dir', '')))} — recon {html.escape(str(summary.get('recon_version', '')))}</p>"
             + _table(["stage", "status", "wall s", "peak MiB", "counts"], rows))
@@ -133,6 +134,7 @@ def _sparse(ws, summary) -> tuple[str, object]:
     rows = [[s["model"], s["registered_images"], s["points"], _fmt(s["mean_track_length"]),
              _fmt(s["mean_reprojection_error"]), _fmt(s.get("ba_seconds"))] for s in stats]
     body = _table(["model", "images", "points", "mean track", "mean reproj px", "BA s"], rows)
+    body += _intrinsics(ws, rec)
     unregistered = summary.get("stages", {}).get("sfm", {}).get("counts", {}).get("unregistered", {})
     if unregistered:
         body += "<p>Not registered:</p>" + _table(["image", "reason"], [[k, v] for k, v in unregistered.items()])
@@ -143,6 +145,20 @@ def _sparse(ws, summary) -> tuple[str, object]:
                                         ax.set_xlabel("track length"), ax.set_ylabel("points"))),
                  "track length histogram", 480)
     return body, rec
+
+
+def _intrinsics(ws, rec) -> str:
+    """Each camera's intrinsics as ingest set them (the prior) beside those SfM refined."""
+    priors = {c["camera_id"]: c for c in (read_json(ws.ingest_path) or {}).get("cameras", [])}
+    rows = []
+    for camera_id, cam in sorted(rec.cameras.items()):
+        prior = priors.get(camera_id, {})
+        before = prior.get("params")
+        rows.append([camera_id, cam.model.name, f"{cam.width}×{cam.height}",
+                     _fmt(before[0]) if before else "", "trusted" if prior.get("prior_focal_length") else "guess",
+                     _fmt(float(cam.params[0])), ", ".join(_fmt(float(v)) for v in cam.params)])
+    return "<p>Intrinsics: the focal ingest started from and the parameters SfM refined.</p>" + _table(
+        ["camera", "model", "size", "prior focal px", "prior", "refined focal px", "refined parameters"], rows)
 
 
 def _check(ws) -> str:

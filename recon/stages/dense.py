@@ -126,6 +126,9 @@ def run(ctx) -> dict:
         write_colmap_array(ws.confidence_path(job["name"]), ncc)
         write_colmap_array(ws.depth_map_path(job["name"]), np.where(np.isfinite(depth), depth, 0))  # last: marks done
         bar.update(1)
+        done = sum(computed_by.values())
+        ctx.log.debug(f"[dense] {job['name']}: {method}, {float(np.isfinite(depth).mean()):.0%} of its pixels "
+                      f"with a depth ({done}/{len(jobs)})")
     bar.close()
     valid = [float((read_colmap_array(ws.depth_map_path(r["name"])) > 0).mean()) for r in records
              if ws.depth_map_path(r["name"]).exists()]

@@ -145,9 +145,11 @@ def run(ctx) -> dict:
     write_json(ws.transform_path, {"convention": "X_file = T X_sfm (mesh/*.glb, mesh/*.obj; PLY files are in the "
                                                  "SfM frame)", "T": T.tolist(), **record})
     out = {}
-    for suffix in ("glb", "obj"):
-        path = ws.mesh_dir / f"mesh.{suffix}"
-        _write_oriented(ws.mesh_path, path, T)
-        out[suffix] = path.stat().st_size
+    with ctx.progress(2, "export") as bar:
+        for suffix in ("glb", "obj"):
+            path = ws.mesh_dir / f"mesh.{suffix}"
+            _write_oriented(ws.mesh_path, path, T)
+            out[suffix] = path.stat().st_size
+            bar.update()
     return {"files": ["mesh/mesh.ply", "mesh/mesh.glb", "mesh/mesh.obj", "dense/fused.ply", "sparse/0"],
             "up": ctx.options.export.up, "bytes": out}

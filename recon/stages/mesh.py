@@ -27,9 +27,16 @@ def clear(ws) -> None:
 
 
 def run(ctx) -> dict:
+    ws, opts = ctx.workspace, ctx.options.mesh
+    with ctx.progress(1, f"mesh ({opts.method})") as bar:
+        counts = _mesh(ws, opts)
+        bar.update()
+    return counts
+
+
+def _mesh(ws, opts) -> dict:
     import trimesh
 
-    ws, opts = ctx.workspace, ctx.options.mesh
     if opts.method == "poisson":
         cloud = read_point_cloud(ws.fused_path)
         normals = _normals_of(ws.fused_path)

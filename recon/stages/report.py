@@ -6,7 +6,9 @@ from recon.report import build_report
 
 
 def run(ctx) -> dict:
-    path = build_report(ctx.workspace)
+    with ctx.progress(1, "report") as bar:
+        path = build_report(ctx.workspace)
+        bar.update()
     return {"report": str(path.name), "bytes": path.stat().st_size}
 
 

@@ -37,6 +37,10 @@ def test_report_is_self_contained_with_every_section(small_run):
         assert f'<section id="{key}">' in page
     assert not re.search(r"""(src|href)=["']https?://""", page)  # nothing fetched from the network
     assert page.count("data:image/png;base64,") >= 8
+    # no stage shown as running or interrupted: the report's own row says it is being written
+    assert ">interrupted<" not in page and ">running<" not in page and ">writing this page<" in page
+    # the intrinsics ingest started from beside SfM's (the temple's guess 768 px moves to about 1 500)
+    assert "prior focal px" in page and ">768<" in page
 
 
 def test_report_renders_in_headless_chromium(small_run, tmp_path):
