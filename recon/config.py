@@ -334,6 +334,10 @@ def validate(options: RunOptions) -> RunOptions:
         for name, value in zip(names, values):
             if name in ("f", "fx", "fy", "cx", "cy") and not value > 0:
                 raise OptionError(f"option ingest.camera_params: {name} = {value:g} must be positive")
+    largest = options.dense.max_image_size + 2 * options.texture.padding  # a chart can span a whole image
+    if options.texture.enabled and options.texture.atlas_size < largest:
+        raise OptionError(f"option texture.atlas_size: {options.texture.atlas_size} is smaller than an undistorted "
+                          f"image with its padding ({largest} px: dense.max_image_size + 2 × texture.padding)")
     if options.executor == "dask" and importlib.util.find_spec("distributed") is None:
         raise OptionError("option executor: dask needs Dask distributed, which is not installed "
                           "(pip install 'recon[dask]')")

@@ -117,6 +117,7 @@ def test_every_bad_option_exits_2_before_the_workspace_is_created(images, tmp_pa
         ["--set", "nosection.key=1"], ["--set", "dense.window=8"], ["--set", "pairs.method=pairs-file"],
         ["--camera-model", "FISHEYE9"], ["--camera-params", "800,320"], ["--camera-params=-800,320,240,0"],
         ["--workers", "0"], ["--preset", "nonexistent"], ["--scheduler", "tcp://localhost:1"],
+        ["--set", "texture.atlas_size=512"],
     ]
     for extra in cases:
         result = recon("run", images, "-o", ws, *extra)
