@@ -69,9 +69,10 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
         if not source.exists():
             raise ReconError(f"{source}: no mesh in this workspace (run the pipeline through the mesh stage)")
         record = read_json(ws.transform_path)
-        T = np.array(record["T"]) if record else output_frame(ws, read_mesh(source).vertices, "auto")[0]
+        mesh = read_mesh(source)
+        T = np.array(record["T"]) if record else output_frame(ws, mesh.vertices, "auto")[0]
         target = out / f"mesh.{fmt}"
-        _write_oriented(source, target, T)
+        _write_oriented(mesh, target, T)
         return [target]
     from recon.io.nerfstudio import write_transforms
     from recon.mvs.views import load_views
@@ -106,8 +107,8 @@ def _export_image(source: Path, target: Path) -> Path:
 
 def output_frame(ws, vertices: np.ndarray, up: str) -> tuple[np.ndarray, dict]:
     """The 4×4 transform X_file = T X_sfm of the GLB and OBJ files, and its record: ``up`` (auto: the
-    up of the registered cameras, ``camera_up``) becomes +Y, the first camera (by name) looks along −Z, and the
-    median of the mesh's vertices is the origin; ``none`` keeps the SfM frame."""
+    registered cameras' up, ``geometry.camera_up``) becomes +Y, the first camera (by name) looks along
+    −Z, and the median of the mesh's vertices is the origin; ``none`` keeps the SfM frame."""
     from recon.config import UP_AXES
     from recon.geometry import camera_up, y_up_frame
 
@@ -126,9 +127,8 @@ def _rotation(image) -> np.ndarray:
     return np.asarray(pose.rotation.matrix())
 
 
-def _write_oriented(source: Path, target: Path, T: np.ndarray) -> None:
-    """``source`` (a PLY mesh in the SfM frame) as GLB or OBJ in the frame of ``T``, with vertex normals."""
-    mesh = read_mesh(source)
+def _write_oriented(mesh, target: Path, T: np.ndarray) -> None:
+    """``mesh`` (trimesh, in the SfM frame) as GLB or OBJ in the frame of ``T``, with vertex normals."""
     colors = getattr(mesh.visual, "vertex_colors", None)
     colors = np.asarray(colors) if colors is not None and len(colors) == len(mesh.vertices) else None
     vertices = np.asarray(mesh.vertices) @ T[:3, :3].T + T[:3, 3]
@@ -141,14 +141,15 @@ def clear(ws) -> None:
 
 def run(ctx) -> dict:
     ws = ctx.workspace
-    T, record = output_frame(ws, read_mesh(ws.mesh_path).vertices, ctx.options.export.up)
+    mesh = read_mesh(ws.mesh_path)
+    T, record = output_frame(ws, mesh.vertices, ctx.options.export.up)
     write_json(ws.transform_path, {"convention": "X_file = T X_sfm (mesh/*.glb, mesh/*.obj; PLY files are in the "
                                                  "SfM frame)", "T": T.tolist(), **record})
     out = {}
     with ctx.progress(2, "export") as bar:
         for suffix in ("glb", "obj"):
             path = ws.mesh_dir / f"mesh.{suffix}"
-            _write_oriented(ws.mesh_path, path, T)
+            _write_oriented(mesh, path, T)
             out[suffix] = path.stat().st_size
             bar.update()
     return {"files": ["mesh/mesh.ply", "mesh/mesh.glb", "mesh/mesh.obj", "dense/fused.ply", "sparse/0"],
