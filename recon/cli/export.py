@@ -11,9 +11,12 @@ from recon.stages.export import FORMATS
 def register(sub) -> None:
     exp = sub.add_parser(
         "export", help="write a workspace's model, cloud or mesh in another format",
-        description="colmap: OUT/sparse/ (binary, or --text) of sparse/0; ply: OUT/fused.ply (or OUT/sparse.ply "
-                    "without a dense run); glb, obj: OUT/mesh.glb|obj from mesh/mesh.ply; nerfstudio: "
-                    "OUT/transforms.json with the registered images undistorted into OUT/images/.")
+        description="colmap: OUT/sparse/0/ (binary, or --text) of sparse/0 and OUT/images/ as the model sees "
+                    "them; colmap-dense: COLMAP's undistorted workspace (OUT/images, OUT/sparse with PINHOLE "
+                    "cameras, OUT/stereo) for OpenMVS, 3DGS or COLMAP's dense stereo; ply: OUT/fused.ply (or "
+                    "OUT/sparse.ply without a dense run); glb, obj: OUT/mesh.glb|obj from mesh/mesh.ply, Y up; "
+                    "nerfstudio: OUT/transforms.json with the registered images undistorted into OUT/images/ and "
+                    "the sparse points.")
     add_workspace_argument(exp)
     exp.add_argument("--format", required=True, choices=FORMATS, help="what to write (see above)")
     exp.add_argument("-o", "--output", type=Path, required=True, metavar="OUT_DIR",

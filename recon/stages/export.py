@@ -4,6 +4,10 @@ a workspace's results in one format, into an output folder.
     colmap      OUT/sparse/0/{cameras,images,points3D,...}.bin (``--text``: .txt) of ``sparse/0``, the layout
                 COLMAP, nerfstudio and 3DGS read, and OUT/images/ as the model sees them (EXIF rotation
                 applied: COLMAP ignores it)
+    colmap-dense  COLMAP's undistorted workspace (OUT/images, OUT/sparse with PINHOLE cameras, OUT/stereo),
+                as ``colmap image_undistorter`` writes it (pycolmap's, cropped to valid pixels: no black
+                border), from the images as the model sees them: what OpenMVS's InterfaceCOLMAP, 3DGS and
+                COLMAP's patch_match_stereo read
     ply         OUT/fused.ply (the dense cloud), or OUT/sparse.ply (sparse points) without a dense run
     glb | obj   OUT/mesh.glb | OUT/mesh.obj from ``mesh/mesh.ply``, Y up (glTF's frame, ``export.up``), with
                 vertex normals; the GLB with vertex colours (OBJ has no standard for them)
@@ -23,7 +27,7 @@ from recon import ReconError
 from recon.io.atomic import read_json, write_json
 from recon.io.ply import read_mesh, write_mesh
 
-FORMATS = ("colmap", "ply", "glb", "obj", "nerfstudio")
+FORMATS = ("colmap", "colmap-dense", "ply", "glb", "obj", "nerfstudio")
 
 
 def _model(ws):
@@ -54,6 +58,8 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
         tmp.rename(out / "sparse")
         images = [_export_image(ws.images_dir / im.name, out / "images" / im.name) for im in rec.images.values()]
         return sorted((out / "sparse" / "0").iterdir()) + sorted(images)
+    if fmt == "colmap-dense":
+        return _colmap_dense(_model(ws), ws.images_dir, out)
     if fmt == "ply":
         fused = ws.fused_path
         if fused.exists():
@@ -87,6 +93,31 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
                                                 np.array([p.color for p in points], np.uint8)))
     write_transforms(out / "transforms.json", frames, "sparse_pc.ply")
     return [out / "transforms.json", out / "sparse_pc.ply"] + [out / f["file_path"] for f in frames]
+
+
+def _colmap_dense(rec, images_dir: Path, out: Path) -> list[Path]:
+    """COLMAP's undistorted workspace of ``rec`` in ``out`` (its images, sparse and stereo folders)."""
+    import tempfile
+
+    import pycolmap
+
+    from recon.io.colmap_model import write_reconstruction
+
+    pycolmap.logging.minloglevel = 2
+    for name in ("images", "sparse", "stereo"):
+        shutil.rmtree(out / name, ignore_errors=True)
+    with tempfile.TemporaryDirectory(dir=out, prefix=".colmap-dense.") as tmp:
+        source = Path(tmp)
+        for image in rec.images.values():
+            _export_image(images_dir / image.name, source / "images" / image.name)
+        write_reconstruction(rec, source / "sparse")
+        options = pycolmap.UndistortCameraOptions()
+        options.blank_pixels = 0.0  # crop to the pixels every ray of which the image saw
+        pycolmap.undistort_images(str(out), str(source / "sparse"), str(source / "images"), output_type="COLMAP",
+                                  undistort_options=options)
+    if not (out / "sparse" / "images.bin").exists():
+        raise ReconError(f"{out}: pycolmap wrote no undistorted model")
+    return sorted(p for p in out.rglob("*") if p.is_file())
 
 
 def _export_image(source: Path, target: Path) -> Path:

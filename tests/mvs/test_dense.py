@@ -180,7 +180,7 @@ def test_recon_export_formats(dense_run, tmp_path, capsys):
     import trimesh
 
     _, ws = dense_run
-    for fmt in ("colmap", "ply", "glb", "obj", "nerfstudio"):
+    for fmt in ("colmap", "colmap-dense", "ply", "glb", "obj", "nerfstudio"):
         assert main(["export", str(ws.root), "--format", fmt, "-o", str(tmp_path / fmt)]) == 0
     ours = pycolmap.Reconstruction(str(ws.root / "sparse" / "0"))
     exported = pycolmap.Reconstruction(str(tmp_path / "colmap" / "sparse" / "0"))
@@ -188,6 +188,16 @@ def test_recon_export_formats(dense_run, tmp_path, capsys):
     for image in exported.images.values():  # the images beside it, at the size of their camera
         size = cv2.imread(str(tmp_path / "colmap" / "images" / image.name)).shape[:2]
         assert size == (exported.cameras[image.camera_id].height, exported.cameras[image.camera_id].width)
+    # colmap-dense: COLMAP's undistorted workspace, PINHOLE cameras, every image, cropped (no black border)
+    dense = pycolmap.Reconstruction(str(tmp_path / "colmap-dense" / "sparse"))
+    assert dense.num_reg_images() == ours.num_reg_images()
+    assert {cam.model.name for cam in dense.cameras.values()} == {"PINHOLE"}
+    assert (tmp_path / "colmap-dense" / "stereo" / "patch-match.cfg").exists()
+    for image in dense.images.values():
+        picture = cv2.imread(str(tmp_path / "colmap-dense" / "images" / image.name))
+        assert picture.shape[:2] == (dense.cameras[image.camera_id].height, dense.cameras[image.camera_id].width)
+        border = np.concatenate([picture[0], picture[-1], picture[:, 0], picture[:, -1]])
+        assert np.mean(border.max(axis=1) == 0) < 0.01, image.name
     assert len(read_point_cloud(tmp_path / "ply" / "fused.ply").points) == len(
         read_point_cloud(ws.root / "dense" / "fused.ply").points)
     for fmt in ("glb", "obj"):
