@@ -33,6 +33,7 @@ def record(images: Path, ws_dir: Path) -> dict:
     import pycolmap
 
     from recon.config import load_options
+    from recon.eval.poses import poses_of
     from recon.io.ply import ply_header
     from recon.pipeline import Context, run_pipeline
     from recon.workspace import Workspace
@@ -44,10 +45,7 @@ def record(images: Path, ws_dir: Path) -> dict:
     run_pipeline(Context(ws, options, logging.getLogger("bench"), quiet=True), until="mesh")
     seconds = time.perf_counter() - start
     rec = pycolmap.Reconstruction(str(ws.model_dir(0)))
-    poses = {}
-    for image in rec.images.values():
-        pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
-        poses[image.name] = np.concatenate([pose.rotation.matrix().ravel(), pose.translation]).tolist()
+    poses = {name: np.concatenate([R.ravel(), t]).tolist() for name, (R, t) in poses_of(rec).items()}
     return {
         "poses": dict(sorted(poses.items())),
         "points3D": rec.num_points3D(),

@@ -133,16 +133,21 @@ def read_mesh(path: Path):
     return mesh
 
 
+def unit_normals(normals: np.ndarray) -> np.ndarray:
+    """Vertex normals (unit, or zero at a vertex of no face or of degenerate faces only) with the zero ones
+    set to +z: glTF wants unit normals everywhere."""
+    normals = np.array(normals, np.float64)
+    normals[np.linalg.norm(normals, axis=1) < 0.5] = (0.0, 0.0, 1.0)
+    return normals
+
+
 def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
     """PLY, OBJ or GLB by the suffix, atomically, with unit vertex normals (area-weighted face normals;
     +z at a vertex without a proper face)."""
     import trimesh
 
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colors, process=False)
-    normals = np.array(mesh.vertex_normals)  # set now, so that every exporter writes them
-    lost = np.linalg.norm(normals, axis=1) < 0.5  # a vertex of no face, or of degenerate faces only
-    normals[lost] = (0.0, 0.0, 1.0)  # glTF wants unit normals everywhere
-    mesh.vertex_normals = normals
+    mesh.vertex_normals = unit_normals(mesh.vertex_normals)  # set now, so that every exporter writes them
     suffix = Path(path).suffix.lower().lstrip(".")
     if suffix not in ("ply", "obj", "glb"):
         raise ReconError(f"{path}: mesh format .{suffix} not supported (ply, obj, glb)")

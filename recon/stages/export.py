@@ -141,21 +141,17 @@ def output_frame(ws, vertices: np.ndarray, up: str) -> tuple[np.ndarray, dict]:
     registered cameras' up, ``geometry.camera_up``) becomes +Y, the first camera (by name) looks along
     −Z, and the median of the mesh's vertices is the origin; ``none`` keeps the SfM frame."""
     from recon.config import UP_AXES
+    from recon.eval.poses import poses_of
     from recon.geometry import camera_up, y_up_frame
 
     if up == "none":
         return np.eye(4), {"up": up}
-    rec = _model(ws)
-    images = sorted(rec.images.values(), key=lambda im: im.name)
-    rotations = [_rotation(im) for im in images]
+    poses = poses_of(_model(ws))
+    names = sorted(poses)
+    rotations = [poses[name][0] for name in names]
     direction = camera_up(rotations) if up == "auto" else np.array(UP_AXES[up], float)
     T = y_up_frame(direction, rotations[0][2], np.median(np.asarray(vertices), axis=0))
-    return T, {"up": up, "up_sfm": direction.tolist(), "facing": images[0].name}
-
-
-def _rotation(image) -> np.ndarray:
-    pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
-    return np.asarray(pose.rotation.matrix())
+    return T, {"up": up, "up_sfm": direction.tolist(), "facing": names[0]}
 
 
 def _write_oriented(mesh, target: Path, T: np.ndarray) -> None:

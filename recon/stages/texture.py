@@ -12,7 +12,7 @@ import numpy as np
 
 from recon import ReconError
 from recon.io.atomic import read_json
-from recon.io.ply import read_mesh
+from recon.io.ply import read_mesh, unit_normals
 from recon.io.textured import write_textured_glb, write_textured_obj
 from recon.mesh import decimate
 from recon.mesh.texture import TextureView, texture_mesh
@@ -59,9 +59,8 @@ def run(ctx) -> dict:
         bar.update()
     record = read_json(ws.transform_path)
     T = np.array(record["T"]) if record else np.eye(4)
-    normals = trimesh.Trimesh(vertices, faces, process=False).vertex_normals[textured.source_vertex] @ T[:3, :3].T
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    normals[np.linalg.norm(normals, axis=1) < 0.5] = (0.0, 0.0, 1.0)
+    normals = unit_normals(trimesh.Trimesh(vertices, faces, process=False).vertex_normals[textured.source_vertex]
+                           @ T[:3, :3].T)
     points = textured.vertices @ T[:3, :3].T + T[:3, 3]
     jpeg = opts.image_format == "jpg"
     suffix, flags = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality]) if jpeg else (".png", [])
