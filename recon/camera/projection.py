@@ -101,7 +101,10 @@ def unproject(pixels: np.ndarray, unified: np.ndarray, iterations: int = 20) -> 
     for _ in range(iterations):
         X = np.c_[uv, np.ones(len(uv))]
         pix, J_X, _ = project(X, unified, jacobians=True)
-        step = np.linalg.solve(J_X[:, :, :2], (pixels - pix)[:, :, None])[:, :, 0]
+        (a, b), (c, d) = J_X[:, 0, :2].T, J_X[:, 1, :2].T  # the 2×2 systems, solved by Cramer's rule
+        ex, ey = (pixels - pix).T
+        det = a * d - b * c
+        step = np.stack([(d * ex - b * ey) / det, (a * ey - c * ex) / det], axis=1)
         uv = uv + step
         if np.abs(step).max() < 1e-14:
             break

@@ -4,7 +4,7 @@ Unknowns: image poses ``cam_from_world`` (R, t; updated as R ← exp([δθ]) R, 
 3D points, and per camera the free intrinsics (focal, optionally distortion; principal point fixed).
 Residuals are reprojection errors in pixels under a Cauchy loss of scale ``loss_scale`` (iteratively
 reweighted). Each iteration eliminates the points (3×3 blocks) and solves the reduced camera system
-with a dense Cholesky factorisation (sparse conjugate gradients, block-Jacobi preconditioned, above
+with a dense Cholesky factorisation (conjugate gradients, Jacobi preconditioned, above
 ``dense_limit`` unknowns).
 """
 
@@ -19,6 +19,13 @@ from scipy.sparse.linalg import LinearOperator, cg
 from scipy.spatial.transform import Rotation
 
 from recon.camera.projection import project
+from recon.sfm.ba_kernels import (
+    cauchy_cost,
+    linearize,
+    normal_equations,
+    point_steps,
+    reduced_system,
+)
 
 
 @dataclass
@@ -70,18 +77,6 @@ def total_cost(p: BAProblem, options: BAOptions | None = None) -> float:
     return _cost((_residuals(p) ** 2).sum(1), s2)
 
 
-def _inverse_3x3(M: np.ndarray) -> np.ndarray:
-    """Inverses of a stack (n, 3, 3) by cofactors (several times faster than np.linalg.inv on 3×3)."""
-    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
-    d, e, f = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
-    g, h, i = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
-    cof = np.stack([e * i - f * h, c * h - b * i, b * f - c * e,
-                    f * g - d * i, a * i - c * g, c * d - a * f,
-                    d * h - e * g, b * g - a * h, a * e - b * d], axis=1).reshape(-1, 3, 3)
-    det = a * cof[:, 0, 0] + b * cof[:, 1, 0] + c * cof[:, 2, 0]
-    return cof / det[:, None, None]
-
-
 def _camera_columns(p: BAProblem, pose_col, intr_col, intr_k, n_c: int) -> np.ndarray:
     """Per image, the camera-side columns its observations touch: 6 pose then its camera's free
     intrinsics, padded with ``n_c`` (a discarded slot) where fixed."""
@@ -94,47 +89,11 @@ def _camera_columns(p: BAProblem, pose_col, intr_col, intr_k, n_c: int) -> np.nd
     return cols
 
 
-def _runs(keys: np.ndarray) -> np.ndarray:
-    """Start of each run of equal values in ``keys`` (sorted)."""
-    return np.nonzero(np.r_[True, keys[1:] != keys[:-1]])[0] if len(keys) else np.zeros(0, np.int64)
-
-
-def _image_pair_runs(link_point: np.ndarray, link_image: np.ndarray, n_img: int) -> list:
-    """Every pair (a, b) of observations of one point with image(a) ≤ image(b), as positions in the
-    point-sorted ``link`` arrays, grouped by image pair: a list of (i, j, a, b)."""
-    starts = _runs(link_point)
-    lengths = np.diff(np.r_[starts, len(link_point)])
-    first, second = [], []
-    for L in np.unique(lengths):
-        track = starts[lengths == L][:, None] + np.arange(L)  # (points, L)
-        u, v = (x.ravel() for x in np.meshgrid(np.arange(L), np.arange(L), indexing="ij"))
-        a, b = track[:, u].ravel(), track[:, v].ravel()
-        keep = link_image[a] <= link_image[b]
-        first.append(a[keep])
-        second.append(b[keep])
-    if not first:
-        return []
-    a, b = np.concatenate(first), np.concatenate(second)
-    key = link_image[a] * n_img + link_image[b]
-    order = np.argsort(key, kind="stable")
-    a, b, key = a[order], b[order], key[order]
-    cut = np.r_[_runs(key), len(key)]
-    return [(int(key[s]) // n_img, int(key[s]) % n_img, a[s:e], b[s:e]) for s, e in zip(cut[:-1], cut[1:])]
-
-
-def _sum_by_point(values: np.ndarray, starts: np.ndarray, present: np.ndarray, n_p: int) -> np.ndarray:
-    """Σ over each point's observations (``values`` sorted by point, runs at ``starts``) into (n_p, ...)."""
-    out = np.zeros((n_p, *values.shape[1:]))
-    if len(values):
-        out[present] = np.add.reduceat(values, starts, axis=0)
-    return out
-
-
 def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     """Run LM until the relative cost decrease is below ``function_tolerance``.
 
-    The reduced camera system is assembled per pair of images that see a common point, one matrix
-    product each, and the point sums run over observations sorted by point."""
+    Linearisation, the normal equations and the Schur complement are compiled loops
+    (``recon.sfm.ba_kernels``); the reduced camera system is solved by LAPACK."""
     options = options or BAOptions()
     t0 = time.perf_counter()
     s2 = options.loss_scale**2
@@ -154,84 +113,39 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     pt_col[var_pt] = np.arange(var_pt.sum())
     n_p = int(var_pt.sum())
 
-    oi, op = p.obs_image, p.obs_point
-    oc = p.image_camera[oi]
+    oi = np.ascontiguousarray(p.obs_image, np.int64)
+    op = np.ascontiguousarray(p.obs_point, np.int64)
+    obs_xy = np.ascontiguousarray(p.obs_xy, np.float64)
+    image_camera = np.ascontiguousarray(p.image_camera, np.int64)
     image_cols = _camera_columns(p, pose_col, intr_col, intr_k, n_c)
     d = image_cols.shape[1]
-    k_max = d - 6
-    camera_side = (image_cols < n_c).any(axis=1)  # images with a variable column
-    opc = pt_col[op]
-    maps = np.zeros((n_cam, 8, k_max))
+    maps = np.zeros((n_cam, 8, d - 6))
     for c in range(n_cam):
         maps[c, :, : intr_k[c]] = p.param_maps[c]
-    by_camera = [(c, np.nonzero(oc == c)[0]) for c in range(n_cam)] if n_cam > 1 else [(0, slice(None))]
-    fixed_pose = np.nonzero(pose_col[oi] < 0)[0]
-    # observations per image with a variable column (U and its gradient: one product per image)
-    by_image_order = np.argsort(oi, kind="stable")
-    bounds = np.searchsorted(oi[by_image_order], np.arange(n_img + 1))
-    by_image = [(image_cols[i], by_image_order[bounds[i] : bounds[i + 1]])
-                for i in np.nonzero(camera_side)[0] if bounds[i + 1] > bounds[i]]
-    # observations of variable points, sorted by point; "link" ones also touch a camera column (in a
-    # local BA most observations of a point are in fixed images: they count in V, not in S)
-    pt_obs = np.nonzero(opc >= 0)[0]
-    pt_obs = pt_obs[np.argsort(opc[pt_obs], kind="stable")]
-    pt_starts = _runs(opc[pt_obs])
-    pt_present = opc[pt_obs[pt_starts]]
-    link = pt_obs[camera_side[oi[pt_obs]]]
-    link_point = opc[link]
-    link_starts = _runs(link_point)
-    link_present = link_point[link_starts]
-    link_cols = image_cols[oi[link]]
-    pairs = _image_pair_runs(link_point, oi[link], n_img)
+    obs_cols = image_cols[oi]
+    obs_pt = pt_col[op]
+    point_obs = np.nonzero(obs_pt >= 0)[0]
+    point_obs = point_obs[np.argsort(obs_pt[point_obs], kind="stable")]
+    point_starts = np.searchsorted(obs_pt[point_obs], np.arange(n_p + 1))
+    pose_variable = pose_col >= 0
+    N = len(oi)
+    r, Jc, Jp = np.empty((N, 2)), np.empty((N, 2, d)), np.empty((N, 2, 3))
 
-    residual = _residuals(p)
-    cost = _cost((residual**2).sum(1), s2)
+    def cost_now() -> float:
+        return cauchy_cost(p.R, p.t, p.points, p.unified, oi, op, obs_xy, image_camera, s2)
+
+    cost = cost_now()
     report = BAReport(cost, cost, 0, 0.0, [cost])
+    layout = (pose_col, intr_col, intr_k, pt_col)
     lam, nu = 1e-4, 2.0
     for iteration in range(options.max_iterations):
-        R_o = p.R[oi]
-        Xc = np.einsum("nij,nj->ni", R_o, p.points[op]) + p.t[oi]
-        pix, J_X, J_U = project(Xc, p.unified[oc], jacobians=True)
-        r = pix - p.obs_xy
-        # camera-side Jacobian per observation: (N, 2, d) = [pose 6 | free intrinsics k_max]
-        Jc = np.empty((len(oi), 2, d))
-        Jc[:, :, :3] = np.cross(Xc[:, None, :], J_X)  # = J_X @ -[Xc]×, the rotation columns
-        Jc[:, :, 3:6] = J_X
-        for c, obs in by_camera:
-            Jc[obs, :, 6:] = J_U[obs] @ maps[c]
-        Jc[fixed_pose, :, :6] = 0.0
-        J_pt = J_X @ R_o  # (N, 2, 3)
-        # IRLS for the Cauchy loss: Gauss–Newton on residuals and Jacobians scaled by √w
-        sw = np.sqrt(1.0 / (1.0 + (r**2).sum(1) / s2))
-        r, Jc, J_pt = r * sw[:, None], Jc * sw[:, None, None], J_pt * sw[:, None, None]
-        # normal-equation blocks
-        U = np.zeros((n_c + 1, n_c + 1))
-        g_c = np.zeros(n_c + 1)
-        for cols, obs in by_image:
-            J = Jc[obs].reshape(-1, d)
-            U[np.ix_(cols, cols)] += J.T @ J
-            g_c[cols] += J.T @ r[obs].ravel()
-        U, g_c = U[:n_c, :n_c], g_c[:n_c]
-        JpT = J_pt[pt_obs].transpose(0, 2, 1)  # (n, 3, 2)
-        V = _sum_by_point(JpT @ J_pt[pt_obs], pt_starts, pt_present, n_p)
-        g_p = _sum_by_point((JpT @ r[pt_obs, :, None])[:, :, 0], pt_starts, pt_present, n_p)
-        Wt = J_pt[link].transpose(0, 2, 1) @ Jc[link]  # (n_link, 3, d) = Wᵀ
+        linearize(p.R, p.t, p.points, p.unified, maps, oi, op, obs_xy, image_camera, pose_variable, s2, r, Jc, Jp)
+        U, g_c, V, g_p, Wt = normal_equations(Jc, Jp, r, obs_cols, obs_pt, n_c, n_p)
+        U_diag = np.maximum(np.diag(U)[:n_c], 1e-9)
+        V_diag = np.maximum(np.einsum("nii->ni", V), 1e-9)
+        g_cam = g_c[:n_c]
         while True:
-            Ud = U + lam * np.diag(np.maximum(np.diag(U), 1e-9))
-            Vd = V + lam * np.maximum(np.einsum("nii->ni", V), 1e-9)[:, :, None] * np.eye(3)
-            Vinv = _inverse_3x3(Vd)
-            # reduced camera system S = U - Σ_points W Vinv Wᵀ, rhs = -(g_c - Σ W Vinv g_p)
-            Zt = Vinv[link_point] @ Wt
-            S = np.zeros((n_c + 1, n_c + 1))
-            for i, j, a, b in pairs:
-                block = Zt[a].reshape(-1, d).T @ Wt[b].reshape(-1, d)
-                S[np.ix_(image_cols[i], image_cols[j])] -= block
-                if i != j:
-                    S[np.ix_(image_cols[j], image_cols[i])] -= block.T
-            S = Ud + S[:n_c, :n_c]
-            Vg = (Vinv @ g_p[:, :, None])[:, :, 0]
-            wvg = (Vg[link_point][:, None, :] @ Wt)[:, 0, :]  # (n_link, d)
-            rhs = -(g_c - np.bincount(link_cols.ravel(), weights=wvg.ravel(), minlength=n_c + 1)[:n_c])
+            S, rhs, Vinv = reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, n_c, lam)
             try:
                 if n_c <= options.dense_limit:
                     dc = cho_solve(cho_factor(S), rhs) if n_c else np.zeros(0)
@@ -241,24 +155,20 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            dc_full = np.r_[dc, 0.0]
-            back = _sum_by_point((Wt @ dc_full[link_cols][:, :, None])[:, :, 0], link_starts, link_present, n_p)
-            dp = (Vinv @ (-g_p - back)[:, :, None])[:, :, 0]
+            dp = point_steps(Vinv, g_p, Wt, np.r_[dc, 0.0], obs_cols, point_obs, point_starts)
             saved = _parameters(p)
-            _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col)
-            new_residual = _residuals(p)
-            new_cost = _cost((new_residual**2).sum(1), s2)
+            _apply(p, dc, dp, *layout)
+            new_cost = cost_now()
             if np.isfinite(new_cost) and new_cost < cost:
                 # Nielsen's update from the gain ratio of actual to predicted decrease (the model's
                 # decrease hᵀ(λDh − g) is of Σ r², the scale of the cost, twice the ½‖r‖² of LM's model)
-                predicted = (dc @ (lam * np.maximum(np.diag(U), 1e-9) * dc - g_c)
-                             + np.sum(dp * (lam * np.maximum(np.einsum("nii->ni", V), 1e-9) * dp - g_p)))
+                predicted = dc @ (lam * U_diag * dc - g_cam) + np.sum(dp * (lam * V_diag * dp - g_p))
                 rho = (cost - new_cost) / max(predicted, 1e-300)
                 lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
                 lam = max(lam, 1e-12)
                 nu = 2.0
                 if rho > 1.0:  # the model underestimates the decrease (IRLS steps fall short): extend
-                    new_cost = _extend_step(p, dc, dp, new_cost, s2, (pose_col, intr_col, intr_k, pt_col))
+                    new_cost = _extend_step(p, dc, dp, new_cost, layout, cost_now)
                 break
             _restore(p, saved)
             lam *= nu
@@ -286,7 +196,7 @@ def _restore(p: BAProblem, saved: tuple) -> None:
     p.R[:], p.t[:], p.points[:], p.unified[:] = saved
 
 
-def _extend_step(p: BAProblem, dc, dp, cost: float, s2: float, layout, doublings: int = 3) -> float:
+def _extend_step(p: BAProblem, dc, dp, cost: float, layout, cost_now, doublings: int = 3) -> float:
     """After an accepted step h: try 2h, 4h, ... (up to ``doublings`` times) along the same direction
     while the cost keeps falling; returns the cost where it stopped. Under a Cauchy loss whose scale
     is below most residuals, the IRLS normal equations overstate the curvature and the accepted
@@ -296,7 +206,7 @@ def _extend_step(p: BAProblem, dc, dp, cost: float, s2: float, layout, doublings
     for _ in range(doublings):
         kept = _parameters(p)
         _apply(p, scale * dc, scale * dp, *layout)
-        trial = _cost((_residuals(p) ** 2).sum(1), s2)
+        trial = cost_now()
         if not trial < cost:
             _restore(p, kept)
             break
@@ -305,11 +215,12 @@ def _extend_step(p: BAProblem, dc, dp, cost: float, s2: float, layout, doublings
 
 
 def _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col) -> None:
-    for i in np.nonzero(pose_col >= 0)[0]:
-        d = dc[pose_col[i] : pose_col[i] + 6]
-        dR = Rotation.from_rotvec(d[:3]).as_matrix()
-        p.R[i] = dR @ p.R[i]
-        p.t[i] = dR @ p.t[i] + d[3:]
+    var = np.nonzero(pose_col >= 0)[0]
+    if len(var):
+        d = dc[pose_col[var, None] + np.arange(6)]
+        dR = Rotation.from_rotvec(d[:, :3]).as_matrix()
+        p.R[var] = dR @ p.R[var]
+        p.t[var] = np.einsum("nij,nj->ni", dR, p.t[var]) + d[:, 3:]
     for c in np.nonzero(intr_k)[0]:
         p.unified[c] += p.param_maps[c] @ dc[intr_col[c] : intr_col[c] + intr_k[c]]
     var = pt_col >= 0

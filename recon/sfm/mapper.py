@@ -70,6 +70,8 @@ class IncrementalMapper:
         self.n_images = len(data.keypoints)
         self.tracks = build_tracks([len(k) for k in data.keypoints],
                                    {k: g.inliers for k, g in data.geometries.items()})
+        self.keypoint_offset = np.concatenate([[0], np.cumsum([len(k) for k in data.keypoints])]).astype(np.int64)
+        self.all_keypoints = (np.concatenate(data.keypoints) if data.keypoints else np.zeros((0, 2))).astype(np.float64)
         self.normalised_cache: dict[tuple[int, bytes], np.ndarray] = {}
         free = set()
         if not options.fix_intrinsics:
@@ -96,6 +98,25 @@ class IncrementalMapper:
             self.normalised_cache[key] = unproject(self.data.keypoints[image], model.unified[cam])
         return self.normalised_cache[key][kp_idx]
 
+    def _triangulated(self, model: Model) -> np.ndarray:
+        """Per track: whether the model has its point."""
+        has = np.zeros(len(self.tracks.elements), bool)
+        has[np.fromiter(model.points, np.int64, len(model.points))] = True
+        return has
+
+    def _active_rows(self, model: Model, point_ids: list) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of ``tracks.flat`` of the points' active observations, and the position in
+        ``point_ids`` of each row's point."""
+        rows, owner = self.tracks.gather(np.asarray(point_ids, np.int64))
+        if not len(rows):
+            return rows, owner
+        active = np.concatenate([model.active[p] for p in point_ids])
+        return rows[active], owner[active]
+
+    def _pixels(self, elements: np.ndarray) -> np.ndarray:
+        """Keypoint pixels (n, 2) of rows (image index, keypoint index)."""
+        return self.all_keypoints[self.keypoint_offset[elements[:, 0]] + elements[:, 1]]
+
     def _triangulate(self, model: Model, tracks) -> int:
         """Robust triangulation of the tracks' registered observations; returns how many got a point.
 
@@ -105,26 +126,31 @@ class IncrementalMapper:
         Observations that disagree (a wrong match joined into the track) stay inactive. Tracks are
         processed together, grouped by their number of registered observations.
         """
+        tracks = np.asarray(tracks, np.int64)
         registered = np.zeros(self.n_images, bool)
         registered[list(model.R)] = True
-        by_length: dict[int, list] = {}
-        for track in tracks:
-            reg = np.nonzero(registered[self.tracks.elements[track][:, 0]])[0]
-            if len(reg) >= 2:
-                by_length.setdefault(len(reg), []).append((int(track), reg))
-        if not by_length:
-            return 0
+        rows, owner = self.tracks.gather(tracks)
+        reg = registered[self.tracks.flat[rows, 0]]
+        rows, owner = rows[reg], owner[reg]
+        counts = np.bincount(owner, minlength=len(tracks))
+        first = np.cumsum(counts) - counts
         R_of = np.zeros((self.n_images, 3, 3))  # the registered poses by image index
         t_of = np.zeros((self.n_images, 3))
         for i in model.R:
             R_of[i], t_of[i] = model.R[i], model.t[i]
-        return sum(self._triangulate_group(model, items, R_of, t_of) for items in by_length.values())
+        made = 0
+        for L in np.unique(counts[counts >= 2]):
+            mine = np.nonzero(counts == L)[0]
+            group_rows = rows[first[mine][:, None] + np.arange(L)]  # (T, L) rows of tracks.flat
+            made += self._triangulate_group(model, tracks[mine], group_rows, R_of, t_of)
+        return made
 
-    def _triangulate_group(self, model: Model, items: list, R_of: np.ndarray, t_of: np.ndarray) -> int:
-        """``_triangulate`` for tracks with the same number L of registered observations; ``R_of``,
-        ``t_of``: the registered poses by image index."""
-        n_t, L = len(items), len(items[0][1])
-        obs = np.stack([self.tracks.elements[track][reg] for track, reg in items])  # (T, L, 2)
+    def _triangulate_group(self, model: Model, tracks: np.ndarray, flat_rows: np.ndarray, R_of: np.ndarray,
+                           t_of: np.ndarray) -> int:
+        """``_triangulate`` for tracks with the same number L of registered observations, ``flat_rows``
+        (T, L) of ``tracks.flat``; ``R_of``, ``t_of``: the registered poses by image index."""
+        n_t, L = flat_rows.shape
+        obs = self.tracks.flat[flat_rows]  # (T, L, 2)
         images = obs[..., 0]
         Rs, ts = R_of[images], t_of[images]
         uv = np.empty((n_t, L, 2))
@@ -163,12 +189,13 @@ class IncrementalMapper:
         errors, depths = self._obs_errors(model, np.repeat(X_best, L, axis=0), obs.reshape(-1, 2))
         good = ((errors < self.opt.max_reproj_error) & (depths > 0)).reshape(n_t, L)
         keep = valid.any(1) & (good.sum(1) >= 2) & (_max_angles_deg(X_best, centres, good) >= self.opt.min_tri_angle_deg)
+        slots = flat_rows - self.tracks.start[tracks][:, None]
+        sizes = self.tracks.start[tracks + 1] - self.tracks.start[tracks]
         for k in np.nonzero(keep)[0]:
-            track, reg = items[k]
-            active = np.zeros(len(self.tracks.elements[track]), bool)
-            active[reg[good[k]]] = True
-            model.points[track] = X_best[k]
-            model.active[track] = active
+            active = np.zeros(sizes[k], bool)
+            active[slots[k][good[k]]] = True
+            model.points[int(tracks[k])] = X_best[k]
+            model.active[int(tracks[k])] = active
         return int(keep.sum())
 
     def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray):
@@ -180,11 +207,7 @@ class IncrementalMapper:
         t = np.stack([model.t[i] for i in images])[at]
         Xc = np.einsum("nij,nj->ni", R, np.broadcast_to(X, (len(imgs), 3))) + t
         pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
-        obs = np.empty((len(imgs), 2))
-        for n, i in enumerate(images):
-            mine = at == n
-            obs[mine] = self.data.keypoints[i][elements[mine, 1]]
-        return np.linalg.norm(pix - obs, axis=1), Xc[:, 2]
+        return np.linalg.norm(pix - self._pixels(elements), axis=1), Xc[:, 2]
 
     # --- initialisation -------------------------------------------------------------------------
     def _initial_pair(self, excluded: set[int]):
@@ -246,12 +269,13 @@ class IncrementalMapper:
     def _next_images(self, model: Model, excluded: set[int]) -> list[tuple[float, int, int]]:
         """Unregistered images ranked by visible triangulated points × their spread over a 4×4 grid."""
         ranked = []
+        has = self._triangulated(model)
         for i in range(self.n_images):
             if i in model.R or i in excluded:
                 continue
             tr = self.tracks.of_keypoint[i]
             vis = np.nonzero(tr >= 0)[0]
-            vis = vis[[int(tr[k]) in model.points for k in vis]]
+            vis = vis[has[tr[vis]]]
             if len(vis) == 0:
                 continue
             cam = self.data.image_camera[i]
@@ -265,7 +289,7 @@ class IncrementalMapper:
         """PnP on the 2D-3D matches; where that fails, the structure-less fallback."""
         tr = self.tracks.of_keypoint[image]
         kps = np.nonzero(tr >= 0)[0]
-        kps = kps[[int(tr[k]) in model.points for k in kps]]
+        kps = kps[self._triangulated(model)[tr[kps]]]
         if len(kps) < self.opt.abs_pose_min_inliers:
             reason = f"only {len(kps)} triangulated points visible (need {self.opt.abs_pose_min_inliers})"
             return self._register_structureless(model, image, kps, reason)
@@ -329,18 +353,19 @@ class IncrementalMapper:
         if len(tracks):
             X = np.stack([model.points[track] for track in tracks])
             err, depth = self._obs_errors(model, X, np.c_[np.full(len(kps), image), kps])
-            for track, ok in zip(tracks, (err < self.opt.max_reproj_error) & (depth > 0)):
-                if ok:
-                    el = self.tracks.elements[track]
-                    model.active[track][np.nonzero(el[:, 0] == image)[0][0]] = True
+            slots = self.tracks.slot_of_keypoint[image][kps]
+            for track, slot in zip(tracks[(err < self.opt.max_reproj_error) & (depth > 0)],
+                                   slots[(err < self.opt.max_reproj_error) & (depth > 0)]):
+                model.active[int(track)][slot] = True
         self.failures.pop(image, None)
 
     def _triangulate_image(self, model: Model, image: int) -> int:
         tr = self.tracks.of_keypoint[image]
-        return self._triangulate(model, [t for t in np.unique(tr[tr >= 0]) if int(t) not in model.points])
+        tracks = np.unique(tr[tr >= 0])
+        return self._triangulate(model, tracks[~self._triangulated(model)[tracks]])
 
     def _retriangulate(self, model: Model) -> int:
-        return self._triangulate(model, [t for t in range(len(self.tracks.elements)) if t not in model.points])
+        return self._triangulate(model, np.nonzero(~self._triangulated(model))[0])
 
     # --- bundle adjustment ----------------------------------------------------------------------
     def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
@@ -348,26 +373,29 @@ class IncrementalMapper:
         """One BA of the model's images (``variable``: only those, a local BA); ``final`` frees the
         principal point; ``last`` (default: ``final``) uses the final tolerance."""
         images = sorted(model.R)
-        img_index = {img: k for k, img in enumerate(images)}
-        if variable is None:
-            point_ids = list(model.points)
-        else:
-            point_ids = [p for p in model.points
-                         if any(self.tracks.elements[p][a, 0] in variable for a in np.nonzero(model.active[p])[0])]
+        img_index = np.full(self.n_images, -1)
+        img_index[images] = np.arange(len(images))
+        point_ids = list(model.points)
+        rows, owner = self._active_rows(model, point_ids)
+        if variable is not None:
+            in_window = np.zeros(self.n_images, bool)
+            in_window[list(variable)] = True
+            chosen = np.zeros(len(point_ids), bool)
+            chosen[owner[in_window[self.tracks.flat[rows, 0]]]] = True
+            renumber = np.cumsum(chosen) - 1
+            point_ids = [p for p, c in zip(point_ids, chosen) if c]
+            keep = chosen[owner]
+            rows, owner = rows[keep], renumber[owner[keep]]
         if not point_ids:
             return
-        oi, op, xy = [], [], []
-        for n, p in enumerate(point_ids):
-            el = self.tracks.elements[p][model.active[p]]
-            oi.extend(img_index[i] for i in el[:, 0])
-            op.extend([n] * len(el))
-            xy.extend(self.data.keypoints[i][k] for i, k in el)
+        elements = self.tracks.flat[rows]
+        oi, op, xy = img_index[elements[:, 0]], owner, self._pixels(elements)
         var = np.array([(variable is None or img in variable) and img not in fixed for img in images])
         maps = self.final_maps if final else self.param_maps if refine_intrinsics else self.fixed_maps
         problem = BAProblem(
             R=np.stack([model.R[i] for i in images]), t=np.stack([model.t[i] for i in images]),
             points=np.stack([model.points[p] for p in point_ids]), unified=model.unified,
-            param_maps=maps, obs_image=np.array(oi), obs_point=np.array(op), obs_xy=np.array(xy),
+            param_maps=maps, obs_image=oi, obs_point=op, obs_xy=xy,
             image_camera=self.data.image_camera[images], variable_images=var,
         )
         if variable is not None:  # local: a few iterations, the global ones finish the job
@@ -390,28 +418,32 @@ class IncrementalMapper:
         point_ids = [p for p in point_ids if p in model.points]
         if not point_ids:
             return
-        elements = [self.tracks.elements[p][model.active[p]] for p in point_ids]
-        positions = [np.nonzero(model.active[p])[0] for p in point_ids]
-        counts = np.array([len(e) for e in elements])
-        el = np.concatenate(elements)
-        owner = np.repeat(np.arange(len(point_ids)), counts)
+        rows, owner = self._active_rows(model, point_ids)
+        el = self.tracks.flat[rows]
         X = np.stack([model.points[p] for p in point_ids])[owner]
         errors, depths = self._obs_errors(model, X, el)
         bad = (errors >= self.opt.max_reproj_error) | (depths <= 0)
-        # unit rays from the camera centres, for the largest angle per point
-        centre = {i: -(model.R[i].T @ model.t[i]) for i in model.R}
-        centres = np.stack([centre[i] for i in el[:, 0]])
-        rays = X - centres
+        ids = np.asarray(point_ids, np.int64)
+        for n in np.nonzero(bad)[0]:
+            track = int(ids[owner[n]])
+            model.active[track][rows[n] - self.tracks.start[track]] = False
+        # unit rays from the camera centres of the kept observations, for the largest angle per point
+        centre = np.zeros((self.n_images, 3))
+        for i in model.R:
+            centre[i] = -(model.R[i].T @ model.t[i])
+        kept, kept_owner = ~bad, owner[~bad]
+        rays = X[kept] - centre[el[kept, 0]]
         rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+        counts = np.bincount(kept_owner, minlength=len(point_ids))
+        first = np.cumsum(counts) - counts
+        drop = counts < 2
         cos_min = np.cos(np.radians(self.opt.min_tri_angle_deg))
-        start = np.concatenate([[0], np.cumsum(counts)])
-        for n, p in enumerate(point_ids):
-            a, b = start[n], start[n + 1]
-            keep = ~bad[a:b]
-            model.active[p][positions[n][~keep]] = False
-            r = rays[a:b][keep]
-            if len(r) < 2 or (r @ r.T).min() > cos_min:
-                del model.points[p], model.active[p]
+        for L in np.unique(counts[counts >= 2]):
+            mine = np.nonzero(counts == L)[0]
+            r = rays[first[mine][:, None] + np.arange(L)]  # (T, L, 3)
+            drop[mine] = (r @ r.transpose(0, 2, 1)).min(axis=(1, 2)) > cos_min
+        for n in np.nonzero(drop)[0]:
+            del model.points[point_ids[n]], model.active[point_ids[n]]
 
     # --- driver ---------------------------------------------------------------------------------
     def run(self) -> SfmResult:
@@ -514,16 +546,18 @@ class IncrementalMapper:
 
     def _local_window(self, model: Model, image: int) -> set[int]:
         """The new image and the registered images sharing most triangulated points with it."""
-        shared: dict[int, int] = {}
         tr = self.tracks.of_keypoint[image]
-        for track in np.unique(tr[tr >= 0]):
-            if int(track) in model.points:
-                el = self.tracks.elements[int(track)][model.active[int(track)]]
-                for other in el[:, 0]:
-                    if other != image:
-                        shared[int(other)] = shared.get(int(other), 0) + 1
-        best = sorted(shared, key=shared.get, reverse=True)[: self.opt.local_ba_images - 1]
-        return {image, *best}
+        tracks = np.unique(tr[tr >= 0])
+        tracks = tracks[self._triangulated(model)[tracks]]
+        rows, _ = self._active_rows(model, [int(t) for t in tracks])
+        others = self.tracks.flat[rows, 0]
+        others = others[others != image]
+        # images in order of first appearance, then by count (a stable sort), as a dict tally gives
+        seen, first = np.unique(others, return_index=True)
+        by_appearance = np.argsort(first, kind="stable")
+        seen, counts = seen[by_appearance], np.bincount(others)[seen[by_appearance]]
+        best = seen[np.argsort(-counts, kind="stable")][: self.opt.local_ba_images - 1]
+        return {image, *(int(b) for b in best)}
 
 
 MAX_TRIANGULATION_PAIRS = 64

@@ -18,11 +18,23 @@ from recon.graph import UnionFind
 
 @dataclass
 class Tracks:
-    """``elements[k]`` is an (m, 2) array of (image index, keypoint index) of track k;
-    ``of_keypoint[i][j]`` is the track of keypoint j of image i, or -1."""
+    """``elements[k]`` is an (m, 2) array of (image index, keypoint index) of track k, a view of
+    ``flat[start[k]:start[k + 1]]``; ``of_keypoint[i][j]`` is the track of keypoint j of image i, or
+    -1, and ``slot_of_keypoint[i][j]`` its row in that track's elements."""
 
     elements: list[np.ndarray]
     of_keypoint: list[np.ndarray]
+    slot_of_keypoint: list[np.ndarray]
+    flat: np.ndarray  # (M, 2) int64
+    start: np.ndarray  # (n_tracks + 1,) int64
+
+    def gather(self, tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of ``flat`` of the given tracks, in order, and which of ``tracks`` each row is of."""
+        tracks = np.asarray(tracks, np.int64)
+        counts = self.start[tracks + 1] - self.start[tracks]
+        owner = np.repeat(np.arange(len(tracks)), counts)
+        first = np.cumsum(counts) - counts
+        return self.start[tracks][owner] + np.arange(int(counts.sum())) - first[owner], owner
 
 
 def _split_consistently(nodes: np.ndarray, edges: np.ndarray, node_image: np.ndarray) -> list[np.ndarray]:
@@ -49,8 +61,9 @@ def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], n
             weights.append(np.full(len(inl), len(inl)))
     n = int(offsets[-1])
     of_keypoint = [np.full(k, -1, np.int64) for k in num_keypoints]
+    slot_of_keypoint = [np.full(k, -1, np.int64) for k in num_keypoints]
     if not rows:
-        return Tracks([], of_keypoint)
+        return Tracks([], of_keypoint, slot_of_keypoint, np.zeros((0, 2), np.int64), np.zeros(1, np.int64))
     rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
@@ -72,11 +85,16 @@ def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], n
         edge_label = labels[edges[:, 0]]
         for group in conflicting:
             groups.extend(_split_consistently(group, edges[edge_label == labels[group[0]]], node_image))
-    elements = []
-    for group in groups:
-        imgs = node_image[group]
-        track = np.stack([imgs, group - offsets[imgs]], axis=1)
-        for i, k in track:
-            of_keypoint[i][k] = len(elements)
-        elements.append(track)
-    return Tracks(elements, of_keypoint)
+    sizes = np.array([len(g) for g in groups], np.int64)
+    start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    nodes = np.concatenate(groups).astype(np.int64) if groups else np.zeros(0, np.int64)
+    imgs = node_image[nodes]
+    flat = np.stack([imgs, nodes - offsets[imgs]], axis=1).astype(np.int64)
+    track_of = np.repeat(np.arange(len(groups)), sizes)
+    slot = np.arange(len(nodes)) - start[track_of]
+    for i in np.unique(imgs):
+        mine = imgs == i
+        of_keypoint[i][flat[mine, 1]] = track_of[mine]
+        slot_of_keypoint[i][flat[mine, 1]] = slot[mine]
+    elements = [flat[a:b] for a, b in zip(start[:-1], start[1:])]
+    return Tracks(elements, of_keypoint, slot_of_keypoint, flat, start)

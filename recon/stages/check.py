@@ -71,8 +71,10 @@ def _run_side(job: dict) -> dict:
         shutil.copyfile(job["database"], database)
     else:
         extract_and_match(database, images, job["workers"], job["max_image_size"], job["max_num_features"])
+    mapping = time.perf_counter()
     found = _map(database, images, out)
-    return {"wall_s": time.perf_counter() - start, "peak_rss_mb": peak_rss_mb(), "model": found}
+    end = time.perf_counter()
+    return {"wall_s": end - start, "mapping_s": end - mapping, "peak_rss_mb": peak_rss_mb(), "model": found}
 
 
 def _ours(ws) -> dict:
@@ -80,6 +82,7 @@ def _ours(ws) -> dict:
     stages = ("features", "pairs", "matches", "geometry", "sfm")
     return {
         "wall_s": sum(summary.get(s, {}).get("wall_s") or 0.0 for s in stages),
+        "mapping_s": summary.get("sfm", {}).get("wall_s"),
         "peak_rss_mb": max(max(summary.get(s, {}).get("peak_rss_mb") or 0.0,
                                summary.get(s, {}).get("workers_peak_rss_mb") or 0.0) for s in stages),
     }
@@ -122,7 +125,7 @@ def check_colmap(ws, options, gt: Path | None = None, sides=SIDES, log=None) -> 
                "max_num_features": options.features.max_num_features}
         with ProcessPoolExecutor(1, mp_context=context) as pool:
             run = pool.submit(_run_side, job).result()
-        entry = {"wall_s": run["wall_s"], "peak_rss_mb": run["peak_rss_mb"]}
+        entry = {"wall_s": run["wall_s"], "mapping_s": run["mapping_s"], "peak_rss_mb": run["peak_rss_mb"]}
         if run["model"]:
             rec = pycolmap.Reconstruction(job["out"])
             poses = poses_of(rec)
@@ -132,7 +135,10 @@ def check_colmap(ws, options, gt: Path | None = None, sides=SIDES, log=None) -> 
                 entry["vs_gt"] = _score(poses, gt_poses)
         else:
             entry.update(registered=0, comparison={"flagged": True, "reasons": ["COLMAP built no model"]})
-        entry["time_ratio"] = record["recon"]["wall_s"] / entry["wall_s"] if side == "full" else None
+        # full: features → sparse model on both sides; same matches: our sfm stage against COLMAP's mapper
+        ours_s = record["recon"]["wall_s"] if side == "full" else record["recon"]["mapping_s"]
+        theirs_s = entry["wall_s"] if side == "full" else entry["mapping_s"]
+        entry["time_ratio"] = ours_s / theirs_s if ours_s and theirs_s else None
         record[side] = entry
     record["flagged"] = any(record[s]["comparison"]["flagged"] for s in sides)
     write_json(check_dir / "colmap.json", record)
@@ -157,7 +163,7 @@ def format_table(record: dict, sides=SIDES) -> str:
         return format(v, spec) if isinstance(v, (int, float)) else "-"
 
     rows = [f"{'side':<22} {'images':>7} {'points':>7} {'track':>6} {'reproj':>7} {'rot° med':>8} "
-            f"{'rot° max':>8} {'AUC@5':>6} {'GT AUC@5':>8} {'wall s':>7} {'MiB':>6}"]
+            f"{'rot° max':>8} {'AUC@5':>6} {'GT AUC@5':>8} {'wall s':>7} {'map s':>6} {'ratio':>6} {'MiB':>6}"]
     names = {"recon": "recon", "same_matches": "COLMAP (our matches)", "full": "COLMAP (own pipeline)"}
     for side in ("recon", *sides):
         e = record.get(side)
@@ -169,7 +175,10 @@ def format_table(record: dict, sides=SIDES) -> str:
                     f"{f(e.get('mean_track_length'), '.2f'):>6} {f(e.get('mean_reprojection_error'), '.3f'):>7} "
                     f"{f(c.get('rotation_deg_median'), '.3f'):>8} {f(c.get('rotation_deg_max'), '.3f'):>8} "
                     f"{f(c.get('auc5'), '.1f'):>6} {f(gt.get('auc5'), '.1f'):>8} {f(e.get('wall_s'), '.1f'):>7} "
+                    f"{f(e.get('mapping_s'), '.1f'):>6} {f(e.get('time_ratio'), '.2f'):>6} "
                     f"{f(e.get('peak_rss_mb'), '.0f'):>6}")
+    rows.append("wall s: features → sparse model; map s: the mapping alone (our sfm stage, COLMAP's mapper); "
+                "ratio: ours / COLMAP's of the same column (full: wall s, our matches: map s)")
     for side in sides:
         for reason in record.get(side, {}).get("comparison", {}).get("reasons", []):
             rows.append(f"FLAG vs {names[side]}: {reason}")

@@ -48,15 +48,23 @@ def point_errors(model: Model, result: SfmResult, data: SfmInput) -> dict[int, f
     """Mean reprojection error (pixels) of each point over its active observations."""
     from recon.camera.projection import project
 
-    out = {}
-    for p, X in model.points.items():
-        el = result.tracks.elements[p][model.active[p]]
-        R = np.stack([model.R[i] for i in el[:, 0]])
-        t = np.stack([model.t[i] for i in el[:, 0]])
-        pix = project(np.einsum("nij,j->ni", R, X) + t, model.unified[data.image_camera[el[:, 0]]])
-        obs = np.stack([data.keypoints[i][k] for i, k in el])
-        out[p] = float(np.linalg.norm(pix - obs, axis=1).mean())
-    return out
+    ids = list(model.points)
+    if not ids:
+        return {}
+    rows, owner = result.tracks.gather(np.asarray(ids, np.int64))
+    active = np.concatenate([model.active[p] for p in ids])
+    rows, owner = rows[active], owner[active]
+    el = result.tracks.flat[rows]
+    images = sorted(model.R)
+    R, t = np.zeros((len(data.keypoints), 3, 3)), np.zeros((len(data.keypoints), 3))
+    R[images] = np.stack([model.R[i] for i in images])
+    t[images] = np.stack([model.t[i] for i in images])
+    X = np.stack([model.points[p] for p in ids])[owner]
+    pix = project(np.einsum("nij,nj->ni", R[el[:, 0]], X) + t[el[:, 0]], model.unified[data.image_camera[el[:, 0]]])
+    offset = np.concatenate([[0], np.cumsum([len(k) for k in data.keypoints])])
+    obs = np.concatenate(data.keypoints)[offset[el[:, 0]] + el[:, 1]]
+    errors = np.bincount(owner, np.linalg.norm(pix - obs, axis=1), len(ids)) / np.bincount(owner, minlength=len(ids))
+    return dict(zip(ids, errors.tolist()))
 
 
 def to_pycolmap(model: Model, result: SfmResult, data: SfmInput, images, cameras):
