@@ -2,11 +2,19 @@
 
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
     python bench/scale.py --sequence N [--cluster-size C]   (cluster-split SfM only; default 200, 50)
+    python bench/scale.py --mapping 50,100,200,400         (mapping time against COLMAP's, by N)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
 executor and worker count, and the speed-up over one local worker; then the cluster-split SfM
 against the unsplit mapper on a synthetic N-image street sequence (``recon/synthetic/tracks.py``):
-wall time, images registered and pose accuracy against the true cameras. One local worker runs in-process
+wall time, images registered and pose accuracy against the true cameras.
+
+``--mapping``: the same synthetic sequence at each N, written to a COLMAP database; our incremental
+mapper, pycolmap's incremental mapper and pycolmap's global mapper (GLOMAP) each read it in a fresh
+process. Prints per N and side the mapping wall time (database read included, imports not), the
+process's peak RSS, the images registered in the largest model and AUC@1/5/10 against the true
+cameras; then the growth exponent of each side's time (least-squares slope of log time on log N,
+over N ≥ 100) and our time over COLMAP's incremental one. One local worker runs in-process
 and is held to one thread here (OpenCV would otherwise use every core), so the ratio is one core
 against two. Each configuration runs in a fresh Python process from a fresh workspace; the sparse
 model for the dense stage is computed once and copied.
@@ -20,7 +28,10 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+
+import numpy as np
 
 
 def stage_time(images: Path, ws_dir: Path, until: str, executor: str, workers: int, overrides=()) -> float:
@@ -48,8 +59,6 @@ def timed(images: Path, ws: Path, stage: str, executor: str, workers: int, overr
 
 def sequence_sfm(n_images: int, cluster_size: int, workers: int = 2) -> None:
     """Cluster-split SfM against the unsplit mapper, same synthetic input, same process."""
-    import time
-
     from recon.config import SfmOptions
     from recon.eval.poses import evaluate_poses
     from recon.executor import LocalExecutor
@@ -80,7 +89,94 @@ def sequence_sfm(n_images: int, cluster_size: int, workers: int = 2) -> None:
     print(f"split / unsplit wall time: {rows['split'] / rows['unsplit']:.2f}")
 
 
+def write_sequence_database(n_images: int, path: Path):
+    """The synthetic sequence's keypoints and verified matches as a COLMAP database; the true poses."""
+    from recon.camera.projection import from_unified
+    from recon.io.database import Database
+    from recon.synthetic.tracks import HEIGHT, WIDTH, sequence_input
+
+    data, R, t = sequence_input(n_images)
+    with Database(path) as db:
+        camera = db.add_camera(data.camera_models[0], WIDTH, HEIGHT,
+                               from_unified(data.camera_models[0], data.camera_unified[0]), prior_focal_length=False)
+        ids = [db.add_image(f"{i:04d}.png", camera) for i in range(n_images)]
+        for image_id, kp in zip(ids, data.keypoints):
+            shapes = np.tile([1.0, 0.0, 0.0, 1.0], (len(kp), 1))
+            db.write_features(image_id, np.c_[kp, shapes], np.zeros((len(kp), 128), np.uint8))
+        for (i, j), g in data.geometries.items():
+            db.write_matches(ids[i], ids[j], g.inliers)
+            db.write_two_view_geometry(ids[i], ids[j], g)
+    return {f"{i:04d}.png": (R[i], t[i]) for i in range(n_images)}
+
+
+def map_side(side: str, database: str, out: str) -> dict:
+    """One mapper on the database, in this (fresh) process: wall time, peak RSS, poses by name."""
+    from recon.executor import peak_rss_mb
+    from recon.io.database import Database
+
+    if side == "recon":
+        from recon.config import SfmOptions
+        from recon.sfm.mapper import IncrementalMapper
+        from recon.stages.sfm import load_input
+
+        start = time.perf_counter()
+        with Database(Path(database), readonly=True) as db:
+            data, images, _ = load_input(db)
+        model = max(IncrementalMapper(data, SfmOptions(max_cluster_size=0)).run().models, key=lambda m: len(m.R))
+        wall = time.perf_counter() - start
+        poses = {images[i].name: (model.R[i], model.t[i]) for i in model.R}
+    else:
+        import pycolmap
+
+        from recon.eval.poses import poses_of
+
+        pycolmap.logging.minloglevel = 2
+        Path(out).mkdir(parents=True, exist_ok=True)
+        mapper = pycolmap.incremental_mapping if side == "colmap" else pycolmap.global_mapping
+        start = time.perf_counter()
+        models = mapper(database, out, out)
+        wall = time.perf_counter() - start
+        best = max(models.values(), key=lambda m: m.num_reg_images()) if models else None
+        poses = poses_of(best) if best is not None else {}
+    return {"wall_s": wall, "peak_rss_mb": peak_rss_mb(), "poses": poses}
+
+
+def mapping_scale(sizes: list[int]) -> None:
+    """Mapping time by N: ours against pycolmap's incremental and global mappers (module docstring)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from recon.eval.poses import evaluate_poses
+
+    sides = ("recon", "colmap", "glomap")
+    times = {s: {} for s in sides}
+    print(f"{'N':>4} {'side':<7} {'map s':>8} {'peak MiB':>8} {'registered':>10} {'AUC@1':>6} {'AUC@5':>6} "
+          f"{'AUC@10':>6} {'rot° med':>8}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            database = Path(tmp) / f"sequence_{n}.db"
+            gt = write_sequence_database(n, database)
+            for side in sides:
+                with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+                    run = pool.submit(map_side, side, str(database), str(Path(tmp) / f"{side}_{n}")).result()
+                times[side][n] = run["wall_s"]
+                m = evaluate_poses(run["poses"], gt) if len(run["poses"]) >= 3 else None
+                auc = (f"{m['auc1']:>6.1f} {m['auc5']:>6.1f} {m['auc10']:>6.1f} {m['rot_err_deg_median']:>8.3f}"
+                       if m else f"{'-':>6} {'-':>6} {'-':>6} {'-':>8}")
+                print(f"{n:>4} {side:<7} {run['wall_s']:>8.1f} {run['peak_rss_mb']:>8.0f} "
+                      f"{len(run['poses']):>6}/{n:<3} {auc}", flush=True)
+            print(f"{n:>4} recon / colmap mapping time: {times['recon'][n] / times['colmap'][n]:.2f}", flush=True)
+    large = [n for n in sizes if n >= 100]
+    if len(large) >= 2:
+        for side in sides:
+            slope = np.polyfit(np.log(large), np.log([times[side][n] for n in large]), 1)[0]
+            print(f"growth exponent of {side} mapping time, N = {large[0]}..{large[-1]}: {slope:.2f}")
+
+
 def main() -> int:
+    if sys.argv[1:2] == ["--mapping"]:
+        mapping_scale([int(n) for n in (sys.argv[2] if len(sys.argv) > 2 else "50,100,200,400").split(",")])
+        return 0
     if sys.argv[1:2] == ["--sequence"]:
         n = int(sys.argv[2]) if len(sys.argv) > 2 else 200
         size = int(sys.argv[sys.argv.index("--cluster-size") + 1]) if "--cluster-size" in sys.argv else 50

@@ -70,6 +70,8 @@ class PairOptions:
     sequential_overlap: int = option(10, "sequential: neighbours on each side", min=1)
     loop_closure: bool = option(True, "sequential: add retrieval neighbours too")
     retrieval_k: int = option(25, "retrieval: nearest images per image", min=1)
+    retrieval_cross_k: int = option(5, "retrieval: where the nearest images split the set into parts, "
+                                       "each image's most similar images in the other parts", min=0)
     vocab_size: int = option(64, "retrieval: VLAD vocabulary size", min=2)
     pairs_file: str = option("", "pairs-file: the file of pairs (one 'name1 name2' per line)")
 

@@ -54,8 +54,14 @@ def vlad(descriptors: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return v / max(np.linalg.norm(v), 1e-12)
 
 
-def retrieval_pairs(descriptor_sets: list[np.ndarray], k: int, vocab_size: int) -> list[tuple[int, int]]:
-    """Each image with its ``k`` most similar images by VLAD; symmetric, each pair once."""
+def retrieval_pairs(descriptor_sets: list[np.ndarray], k: int, vocab_size: int,
+                    cross_k: int = 0) -> list[tuple[int, int]]:
+    """Each image with its ``k`` most similar images by VLAD; symmetric, each pair once.
+
+    The k nearest neighbours can split one capture into parts with no pair between them (three rings
+    of views at different elevations: every image's nearest are on its own ring). Where they do,
+    each image is also paired with its ``cross_k`` most similar images in the other parts, so that
+    verification, not retrieval, decides whether the parts connect."""
     n = len(descriptor_sets)
     centres = train_vocabulary(descriptor_sets, vocab_size)
     g = np.stack([vlad(d, centres) for d in descriptor_sets])
@@ -65,7 +71,23 @@ def retrieval_pairs(descriptor_sets: list[np.ndarray], k: int, vocab_size: int) 
     for i in range(n):
         for j in np.argsort(-sim[i], kind="stable")[: min(k, n - 1)]:
             pairs.add((min(i, int(j)), max(i, int(j))))
+    parts = pair_graph_components(n, pairs)
+    if cross_k and parts.max() > 0:
+        for i in range(n):
+            outside = np.nonzero(parts != parts[i])[0]
+            for j in outside[np.argsort(-sim[i, outside], kind="stable")[:cross_k]]:
+                pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
+
+
+def pair_graph_components(n: int, pairs) -> np.ndarray:
+    """Connected-component label of each of ``n`` images in the graph of ``pairs``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges = np.array(sorted(pairs), np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
 
 
 def select_pairs(n: int, descriptors, opts: PairOptions) -> tuple[str, list[tuple[int, int]]]:
@@ -79,8 +101,8 @@ def select_pairs(n: int, descriptors, opts: PairOptions) -> tuple[str, list[tupl
     if method == "sequential":
         pairs = set(sequential_pairs(n, opts.sequential_overlap))
         if opts.loop_closure and n > opts.sequential_overlap + 1:
-            pairs |= set(retrieval_pairs(descriptors(), opts.retrieval_k, opts.vocab_size))
+            pairs |= set(retrieval_pairs(descriptors(), opts.retrieval_k, opts.vocab_size, opts.retrieval_cross_k))
         return method, sorted(pairs)
     if method == "retrieval":
-        return method, retrieval_pairs(descriptors(), opts.retrieval_k, opts.vocab_size)
+        return method, retrieval_pairs(descriptors(), opts.retrieval_k, opts.vocab_size, opts.retrieval_cross_k)
     raise ValueError(f"pair selection method {method!r}")

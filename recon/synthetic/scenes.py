@@ -5,7 +5,9 @@ over several octaves, so no two surface patches look alike; ``seed`` picks the n
 shading from a fixed light, so a surface point has the same colour in every view. Scenes: ``object``
 (boxes, a sphere and a cylinder on textured ground, a ring of 24 views), ``building`` (a house seen
 along an arc of 14 views) and ``texture`` (what breaks matching and stereo: a textureless block
-beside a wall of one repeated brick pattern, on textured ground; a ring of 24 views). Rendering casts one ray per sub-pixel
+beside a wall of one repeated brick pattern, on textured ground; a ring of 24 views) and ``rings``
+(the object's mesh seen from three rings at 12°, 30° and 52° elevation, a third of the views on
+each: a capture whose rings look alike only within themselves). Rendering casts one ray per sub-pixel
 (Open3D's CPU ray caster), 2×2 super-sampled for the colour; the depth is the exact z-depth of the ray
 through each pixel centre.
 
@@ -30,8 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-SCENES = ("object", "building", "texture")
-DEFAULT_VIEWS = {"object": 24, "building": 14, "texture": 24}
+SCENES = ("object", "building", "texture", "rings")
+DEFAULT_VIEWS = {"object": 24, "building": 14, "texture": 24, "rings": 150}
+RING_ELEVATIONS_DEG = (12.0, 30.0, 52.0)
 DEFAULT_SEED = 7
 LIGHT = np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])
 
@@ -84,7 +87,7 @@ def build_mesh(name: str):
     """The scene's triangle mesh (Open3D legacy), metres, z up, ground at z = 0."""
     import open3d as o3d
 
-    if name == "object":
+    if name in ("object", "rings"):
         parts = [_box((4.0, 4.0, 0.02), (0, 0, -0.01)),
                  _box((0.8, 0.6, 0.5), (0, 0, 0.25)),
                  _box((0.3, 0.3, 0.3), (0.5, -0.45, 0.15))]
@@ -132,6 +135,12 @@ def cameras(name: str, width: int = 640, height: int = 480, views: int | None = 
         if name in ("object", "texture"):
             a = 2 * np.pi * i / n
             c = (2.6 * np.cos(a), 2.6 * np.sin(a), 1.5 + 0.2 * np.sin(3 * a))
+            R, t = look_at(c, (0, 0, 0.4))
+        elif name == "rings":  # ring i % 3, views on it 360° / (n / 3) apart, staggered between rings
+            ring, k, per_ring = i % 3, i // 3, -(-n // 3)
+            a = 2 * np.pi * (k + ring / 3) / per_ring
+            e = np.deg2rad(RING_ELEVATIONS_DEG[ring])
+            c = (2.8 * np.cos(e) * np.cos(a), 2.8 * np.cos(e) * np.sin(a), 0.4 + 2.8 * np.sin(e))
             R, t = look_at(c, (0, 0, 0.4))
         else:  # building: an arc of 120°
             a = np.deg2rad(-150 + 120 * i / max(n - 1, 1))

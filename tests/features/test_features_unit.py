@@ -293,6 +293,13 @@ def test_retrieval_finds_images_that_share_descriptors():
             sets.append(np.minimum(255, np.round(d / np.linalg.norm(d, axis=1, keepdims=True) * 512)).astype(np.uint8))
     pairs = pairs_mod.retrieval_pairs(sets, k=2, vocab_size=16)
     assert all(i // 3 == j // 3 for i, j in pairs) and len(pairs) == 9
+    # the three places are three parts of the nearest-neighbour graph: cross_k links each image to
+    # its most similar images in the other parts, and the graph becomes one
+    assert pairs_mod.pair_graph_components(9, pairs).max() == 2
+    linked = pairs_mod.retrieval_pairs(sets, k=2, vocab_size=16, cross_k=1)
+    assert set(pairs) < set(linked) and pairs_mod.pair_graph_components(9, linked).max() == 0
+    across = [(i, j) for i, j in linked if i // 3 != j // 3]
+    assert all(any(i in p for p in across) for i in range(9)) and len(across) <= 9
 
 
 def test_epipole_inside_the_image_means_forward_motion():

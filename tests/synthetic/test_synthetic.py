@@ -6,6 +6,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from recon.io.maps import read_pfm
 from recon.synthetic.scenes import load_views
@@ -128,3 +129,19 @@ def test_recon_synth_writes_the_texture_scene_with_its_hard_surfaces(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "recon", "synth", str(tmp_path / "x"), "--size", "big"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--size 'big'" in bad.stderr
+
+
+def test_rings_cameras_lie_on_three_elevations_looking_at_the_object():
+    from recon.synthetic.scenes import RING_ELEVATIONS_DEG, cameras
+
+    views = cameras("rings", views=30)
+    target = np.array([0.0, 0.0, 0.4])
+    elevations = []
+    for v in views:
+        offset = v.center - target
+        elevations.append(np.degrees(np.arcsin(offset[2] / np.linalg.norm(offset))))
+        assert np.linalg.norm(offset) == pytest.approx(2.8)
+        # the optical axis (third row of R) points at the target
+        assert v.R[2] @ (-offset / np.linalg.norm(offset)) == pytest.approx(1.0)
+    assert sorted({round(e, 6) for e in elevations}) == pytest.approx(list(RING_ELEVATIONS_DEG))
+    assert [round(e) for e in elevations[:3]] == [12, 30, 52] and len({v.name for v in views}) == 30
