@@ -5,8 +5,9 @@
 A dataset folder holds its images (in ``images/`` or at the top) and optionally ground truth
 (Middlebury ``*_par.txt`` or Strecha ``gt_dense_cameras/``). Prints per dataset and side: images
 registered (largest model), AUC@5 and median rotation error against the ground truth, mean
-reprojection error, the median rotation difference from our model, wall time, peak memory, and our
-time over COLMAP's full pipeline. The COLMAP sides are those of ``recon check-colmap``: its mapper on
+reprojection error, the median rotation difference from our model, wall time, mapping time (our sfm
+stage, COLMAP's mapper), peak memory, and the ratios: on recon's row our features → sparse over
+COLMAP's pipeline, on the row of COLMAP on our matches our sfm stage over COLMAP's mapper. The COLMAP sides are those of ``recon check-colmap``: its mapper on
 our database, and its own pipeline (SIFT at our processing size, exhaustive matching, mapping).
 """
 
@@ -62,7 +63,7 @@ def main() -> None:
     workers = args.workers or os.cpu_count()
     compile_recon()
     print(f"{'dataset':<20} {'side':<22} {'images':>7} {'AUC@5':>6} {'rot° med':>9} {'reproj px':>9} "
-          f"{'vs recon rot° med':>17} {'wall s':>7} {'MiB':>6} {'ratio':>6}")
+          f"{'vs recon rot° med':>17} {'wall s':>7} {'map s':>6} {'MiB':>6} {'ratio':>6}")
     names = {"recon": "recon", "same_matches": "COLMAP (our matches)", "full": "COLMAP (own pipeline)"}
     for dataset in args.datasets:
         images, gt = images_of(dataset), ground_truth(dataset)
@@ -74,11 +75,13 @@ def main() -> None:
             e = record[side]
             g = e.get("vs_gt", {})
             c = e.get("comparison", {})
-            ratio = f"{record['full']['time_ratio']:.2f}" if side == "recon" else ""
+            # recon's row: features → sparse over COLMAP's pipeline; COLMAP on our matches: our sfm
+            # stage over COLMAP's mapper on the same database
+            ratio = record["full" if side == "recon" else side].get("time_ratio") if side != "full" else None
             print(f"{dataset.name:<20} {names[side]:<22} {e.get('registered', 0):>3}/{n:<3} {fmt(g.get('auc5'), '6.1f')} "
                   f"{fmt(g.get('rot_err_deg_median'), '9.3f')} {fmt(e.get('mean_reprojection_error'), '9.3f')} "
-                  f"{fmt(c.get('rotation_deg_median'), '17.3f')} {e['wall_s']:>7.1f} {e['peak_rss_mb']:>6.0f} "
-                  f"{ratio:>6}", flush=True)
+                  f"{fmt(c.get('rotation_deg_median'), '17.3f')} {e['wall_s']:>7.1f} {fmt(e.get('mapping_s'), '6.1f')} "
+                  f"{e['peak_rss_mb']:>6.0f} {fmt(ratio, '6.2f')}", flush=True)
 
 
 if __name__ == "__main__":

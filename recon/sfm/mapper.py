@@ -353,9 +353,8 @@ class IncrementalMapper:
         if len(tracks):
             X = np.stack([model.points[track] for track in tracks])
             err, depth = self._obs_errors(model, X, np.c_[np.full(len(kps), image), kps])
-            slots = self.tracks.slot_of_keypoint[image][kps]
-            for track, slot in zip(tracks[(err < self.opt.max_reproj_error) & (depth > 0)],
-                                   slots[(err < self.opt.max_reproj_error) & (depth > 0)]):
+            agree = (err < self.opt.max_reproj_error) & (depth > 0)
+            for track, slot in zip(tracks[agree], self.tracks.slot_of_keypoint[image][kps][agree]):
                 model.active[int(track)][slot] = True
         self.failures.pop(image, None)
 
