@@ -119,8 +119,14 @@ class GeometryOptions:
 
 @dataclass
 class SfmOptions:
-    """Incremental SfM with our bundle adjustment; thresholds in pixels and degrees."""
+    """Incremental (or global) SfM with our bundle adjustment; thresholds in pixels and degrees."""
 
+    mapper: str = option("incremental", "incremental (next best view) or global (rotation averaging, then "
+                                        "all positions at once; recon.sfm.global_mapper)",
+                         choices=("incremental", "global"))
+    global_min_pair_inliers: int = option(30, "global: fewest inliers of a pair in the view graph", min=5)
+    global_max_rotation_error_deg: float = option(5.0, "global: pairs whose rotation disagrees more with the "
+                                                       "averaged ones are dropped (degrees)", above=0)
     max_reproj_error: float = option(4.0, "largest reprojection error of an observation (px)", above=0)
     min_tri_angle_deg: float = option(1.5, "smallest triangulation angle of a point (degrees)", min=0, max=90)
     init_min_inliers: int = option(50, "fewest inliers of the initial pair", min=8)

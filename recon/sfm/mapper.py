@@ -9,7 +9,7 @@ image that stayed out.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -513,13 +513,26 @@ class IncrementalMapper:
         return model
 
     def refine_merged(self, model: Model) -> None:
-        """A model assembled from refined poses (merged clusters): triangulate every track, one global
-        BA, retriangulate, and the final BA."""
+        """A model assembled from refined poses (merged clusters) or estimated ones (the global
+        mapper): triangulate every track, one global BA, retriangulate, and the final BA."""
         fixed = {min(model.R)}
         self._retriangulate(model)
         self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
         self._retriangulate(model)
         self._final_bundle_adjustment(model, fixed)
+
+    def coarse_refine(self, model: Model, factors: tuple[float, ...]) -> None:
+        """For poses too far off for the usual thresholds (a global mapper's): per factor, triangulate
+        and run a global BA with the reprojection threshold and the loss scale multiplied by it."""
+        options = self.opt
+        for factor in factors:
+            self.opt = replace(options, max_reproj_error=factor * options.max_reproj_error,
+                               ba_loss_scale=factor * options.ba_loss_scale)
+            try:
+                self._retriangulate(model)
+                self._bundle_adjust(model, None, refine_intrinsics=True, fixed={min(model.R)})
+            finally:
+                self.opt = options
 
     def _finish(self, model: Model, fixed: set[int]) -> None:
         for _ in range(2):

@@ -15,6 +15,7 @@ from recon.camera.projection import from_unified, to_unified
 from recon.io.atomic import fsync_folder, write_json
 from recon.io.colmap_model import write_reconstruction
 from recon.sfm.clusters import clustered_sfm
+from recon.sfm.global_mapper import GlobalMapper
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 from recon.workspace import Workspace
 
@@ -99,11 +100,14 @@ def run(ctx) -> dict:
     ws, opts = ctx.workspace, ctx.options.sfm
     with ws.database() as db:
         data, images, cameras = load_input(db)
-    if opts.max_cluster_size and len(images) > opts.max_cluster_size:
+    if opts.mapper == "incremental" and opts.max_cluster_size and len(images) > opts.max_cluster_size:
         result = clustered_sfm(data, opts, ctx.executor, ctx.log)
     else:
         bar = ctx.progress(len(images), "sfm")
-        result = IncrementalMapper(data, opts, ctx.log, progress=lambda n: bar.update(1)).run()
+        if opts.mapper == "global":  # one step: every image of the model at once
+            result = GlobalMapper(data, opts, ctx.log, progress=bar.update).run()
+        else:  # one image at a time
+            result = IncrementalMapper(data, opts, ctx.log, progress=lambda n: bar.update(1)).run()
         bar.close()
     sparse = ws.sparse_dir
     tmp = ws.root / ".sparse.tmp"

@@ -38,6 +38,32 @@ def test_sfm_with_unknown_focal_against_ground_truth(data_dir, pipeline_runs, na
         assert metrics["rot_err_deg_median"] <= rot_median, metrics
 
 
+def test_global_mapper_registers_every_image_against_ground_truth(data_dir, pipeline_runs):
+    """sfm.mapper = global: the temple through the stage, fountain on the incremental run's database."""
+    from pathlib import Path
+
+    from recon.config import load_options
+    from recon.sfm.global_mapper import GlobalMapper
+    from recon.stages.sfm import load_input
+
+    name = "temple_sparse_ring"
+    ws = pipeline_runs(_images(data_dir, name), name + "_global", overrides=["sfm.mapper=global"])
+    assert _summary(ws)["registered"] == 16 and _summary(ws)["models"] == 1
+    metrics = evaluate_poses(read_colmap_poses(ws.root / "sparse" / "0"), read_gt_poses(_gt_path(data_dir, name)))
+    assert metrics["n_registered"] == 16 and metrics["auc5"] >= 90, metrics  # incremental: 95.9
+
+    name = "fountain_p11_small"
+    ws = pipeline_runs(_images(data_dir, name), name)
+    with ws.database() as db:
+        data, images, _ = load_input(db)
+    result = GlobalMapper(data, load_options("default", ["sfm.mapper=global"]).sfm).run()
+    model = result.models[0]
+    assert len(result.models) == 1 and len(model.R) == 11 and not result.unregistered
+    poses = {Path(images[i].name).name: (model.R[i], model.t[i]) for i in model.R}
+    metrics = evaluate_poses(poses, read_gt_poses(_gt_path(data_dir, name)))
+    assert metrics["auc5"] >= 90 and metrics["rot_err_deg_median"] <= 0.15, metrics  # incremental: 97.3, 0.10°
+
+
 def test_sfm_with_known_intrinsics(data_dir, pipeline_runs):
     name = "temple_sparse_ring"
     ws = pipeline_runs(_images(data_dir, name), name + "_known_K_fixed", camera_model="PINHOLE", camera_params=TEMPLE_K,

@@ -231,3 +231,57 @@ def test_cluster_split_sfm_matches_the_unsplit_run():
     assert len(model.R) == 36 and not result.unregistered
     metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, gt)
     assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
+
+
+def test_rotation_averaging_recovers_rotations_and_flags_wrong_pairs():
+    from recon.sfm.global_mapper import average_rotations
+
+    rng = np.random.default_rng(3)
+    n = 12
+    truth = Rotation.random(n, random_state=4).as_matrix()
+    pairs = {}
+    for i in range(n):
+        for j in range(i + 1, min(n, i + 4)):
+            noise = Rotation.from_rotvec(rng.normal(0, np.radians(0.2), 3)).as_matrix()
+            pairs[(i, j)] = (noise @ truth[j] @ truth[i].T, 100)
+    wrong = [(0, 2), (5, 7)]
+    for k in wrong:  # a repeated structure's pose: 30° off
+        pairs[k] = (Rotation.from_euler("z", 30, degrees=True).as_matrix() @ pairs[k][0], 100)
+    R, covered, (I, J, errors) = average_rotations(n, pairs)
+    assert covered.all()
+    # up to one global rotation: R_i = truth_i G
+    G = truth[0].T @ R[0]
+    error = [np.degrees(Rotation.from_matrix(R[i].T @ truth[i] @ G).magnitude()) for i in range(n)]
+    assert max(error) < 0.5, error  # the pairs' noise: 0.35° rms
+    by_pair = dict(zip(zip(I.tolist(), J.tolist()), errors))
+    assert all(by_pair[k] > 20 for k in wrong) and np.median(errors) < 0.5
+
+
+def test_global_positions_from_exact_bearings_up_to_similarity():
+    from recon.sfm.global_mapper import global_positions
+
+    rng = np.random.default_rng(5)
+    centres = rng.uniform(-2, 2, (8, 3))
+    points = rng.uniform(-1, 1, (300, 3)) + [0, 0, 6]
+    obs_image = np.repeat(np.arange(8), 300)
+    obs_point = np.tile(np.arange(300), 8)
+    rays = points[obs_point] - centres[obs_image]
+    bearings = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    c, X, angles = global_positions(bearings, obs_image, obs_point, 8, 300, iterations=300)
+    s, R, t = umeyama(c, centres)
+    fitted = s * c @ R.T + t
+    # alternation converges linearly: close enough for the bundle adjustment that follows
+    assert np.abs(fitted - centres).max() < 0.02 * np.ptp(centres)
+    assert np.median(angles) < 0.1
+
+
+def test_global_mapper_on_a_synthetic_sequence():
+    from recon.sfm.global_mapper import GlobalMapper
+    from recon.synthetic.tracks import sequence_input
+
+    data, R, t = sequence_input(30)
+    result = GlobalMapper(data, SfmOptions(mapper="global")).run()
+    model = result.models[0]
+    assert len(result.models) == 1 and len(model.R) == 30 and not result.unregistered
+    metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, {i: (R[i], t[i]) for i in range(30)})
+    assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics

@@ -1,0 +1,258 @@
+"""Global SfM: rotation averaging, then all camera centres and points at once, then our bundle adjustment.
+
+1. View graph: the relative rotation of each verified pair from the essential matrix of its inliers
+   (normalised by the current intrinsics, MAGSAC), pairs with fewer than ``min_pair_inliers`` left out.
+2. Rotation averaging: the maximum spanning tree (weights: inliers) gives a first estimate, then
+   iteratively reweighted least squares on the tangent-space residuals of all pairs (an L1 start,
+   then Geman–McClure weights, as Chatterjee and Govindu). Pairs whose rotation then disagrees by
+   more than ``max_rotation_error_deg`` are dropped, and the largest connected part is kept.
+3. Global positioning (the formulation GLOMAP published, Pan et al. 2024): camera centres c_i,
+   track points X_k and one scale d per observation minimise Σ ρ(‖d (X_k − c_i) − v_ik‖) over the
+   world-frame unit bearings v_ik, from a random start. Solved by alternation: for fixed scales the
+   problem separates by axis and is linear (the points eliminated, a camera Laplacian solved), for
+   fixed positions each scale is a clamped projection; Cauchy weights are refreshed each round.
+4. The model: two passes of triangulation and global BA at 8× and 2× the reprojection thresholds
+   (global poses start a few tenths of a degree off, too far for 4 px), then every track
+   triangulated robustly, global BA, retriangulation and the final BA
+   (``IncrementalMapper.refine_merged``). Where that moved a focal length by more than 2 %, steps
+   1–4 run once more from the refined intrinsics (priors from the image size alone can be 2× off).
+
+Poses are ``cam_from_world``; angles in degrees; bearings unit vectors.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import (
+    breadth_first_order,
+    connected_components,
+    minimum_spanning_tree,
+)
+from scipy.spatial.transform import Rotation
+
+from recon.camera.projection import unproject
+from recon.config import SfmOptions
+from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
+
+COARSE_FACTORS = (8.0, 2.0)  # step 4's first passes: thresholds × these
+
+
+def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, max_error_px: float) -> dict:
+    """(i, j) → (R_ij = cam_j_from_cam_i rotation, inliers) for the pairs whose essential matrix holds."""
+    normalised = {}
+
+    def rays(i, idx):
+        if i not in normalised:
+            normalised[i] = unproject(data.keypoints[i], unified[data.image_camera[i]])
+        return normalised[i][idx]
+
+    out = {}
+    for (i, j), g in sorted(data.geometries.items()):
+        if len(g.inliers) < min_inliers:
+            continue
+        n1, n2 = rays(i, g.inliers[:, 0].astype(int)), rays(j, g.inliers[:, 1].astype(int))
+        focal = unified[data.image_camera[[i, j]], :2].mean()
+        cv2.setRNGSeed(i * 100003 + j)
+        E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.USAC_MAGSAC, 0.9999, max_error_px / focal)
+        if E is None or E.shape != (3, 3):
+            continue
+        count, R, _, pose_mask = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask)
+        if count >= min_inliers:
+            out[(i, j)] = (R, int(count))
+    return out
+
+
+def average_rotations(n: int, pairs: dict, iterations: int = 100, sigma_deg: float = 5.0):
+    """Rotations (n, 3, 3) cam_from_world (frame of the best-connected image) from relative ones, and
+    the images they cover (one connected part); pairs: (i, j) → (R_ij, weight)."""
+    keys = sorted(pairs)
+    I = np.array([k[0] for k in keys])
+    J = np.array([k[1] for k in keys])
+    weight = np.array([pairs[k][1] for k in keys], float)
+    Rij = np.stack([pairs[k][0] for k in keys])
+    graph = coo_matrix((weight.max() + 1 - weight, (I, J)), shape=(n, n)).tocsr()
+    tree = minimum_spanning_tree(graph)  # the most inliers: weights reversed, all positive
+    tree = tree + tree.T
+    degree = np.bincount(np.r_[I, J], minlength=n)
+    root = int(np.argmax(degree))
+    order, parent = breadth_first_order(tree, root, directed=False)
+    R = np.tile(np.eye(3), (n, 1, 1))
+    index = {k: m for m, k in enumerate(keys)}
+    for node in order[1:]:
+        p = parent[node]
+        if (p, node) in index:  # R_node = R_pn R_p
+            R[node] = Rij[index[(p, node)]] @ R[p]
+        else:  # R_node = R_np^T R_p
+            R[node] = Rij[index[(node, p)]].T @ R[p]
+    covered = np.zeros(n, bool)
+    covered[order] = True
+    edges = covered[I] & covered[J]
+    I, J, weight, Rij = I[edges], J[edges], weight[edges], Rij[edges]
+    m = len(I)
+    # x_j − x_i = log(R_j^T R_ij R_i) per pair, for the right perturbations R_i ← R_i exp(x_i)
+    free = np.nonzero(covered & (np.arange(n) != root))[0]
+    col = -np.ones(n, int)
+    col[free] = np.arange(len(free))
+    sigma = np.radians(sigma_deg)
+    robust = np.ones(m)
+    for it in range(iterations):
+        E = np.einsum("mji,mjk,mkl->mil", R[J], Rij, R[I])
+        e = Rotation.from_matrix(E).as_rotvec()
+        norm = np.linalg.norm(e, axis=1)
+        robust = 1.0 / np.maximum(norm, 1e-4) if it < 5 else sigma**2 / (sigma**2 + norm**2) ** 2
+        w = weight * robust
+        rows = np.r_[np.arange(m), np.arange(m)]
+        cols = np.r_[col[J], col[I]]
+        vals = np.r_[np.ones(m), -np.ones(m)]
+        keep = cols >= 0
+        A = csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(m, len(free)))
+        L = (A.T @ (A.multiply(w[:, None]))).toarray()
+        x = np.linalg.solve(L + 1e-9 * np.eye(len(free)), A.T @ (w[:, None] * e))
+        step = np.zeros((n, 3))
+        step[free] = x
+        R = np.einsum("nij,njk->nik", R, Rotation.from_rotvec(step).as_matrix())
+        if np.abs(x).max(initial=0) < 1e-7:
+            break
+    E = np.einsum("mji,mjk,mkl->mil", R[J], Rij, R[I])
+    errors = np.degrees(np.linalg.norm(Rotation.from_matrix(E).as_rotvec(), axis=1))
+    return R, covered, (I, J, errors)
+
+
+def global_positions(bearings: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray, n_images: int,
+                     n_points: int, iterations: int = 100, scale: float = 0.1, seed: int = 0):
+    """Camera centres (n_images, 3) and points (n_points, 3) from world-frame unit bearings of
+    observations (image, point), minimising Σ ρ(‖d (X − c) − v‖) (module docstring, step 3); the
+    first image of the observations sits at the origin. Returns (centres, points, angular residual
+    per observation in degrees)."""
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-1, 1, (n_images, 3))
+    X = rng.uniform(-1, 1, (n_points, 3))
+    d = np.ones(len(obs_image))
+    w = np.ones(len(obs_image))
+    anchor = int(obs_image[0])
+    free = np.bincount(obs_image, minlength=n_images) > 0
+    free[anchor] = False
+    previous = np.inf
+    for it in range(iterations):
+        a = w * d * d
+        b = bearings / d[:, None]  # X − c ≈ b
+        A = coo_matrix((a, (obs_image, obs_point)), shape=(n_images, n_points)).tocsr()
+        A_point = np.bincount(obs_point, a, n_points)
+        inv = 1.0 / np.maximum(A_point, 1e-12)
+        B = np.stack([np.bincount(obs_point, a * b[:, k], n_points) for k in range(3)], 1)  # Σ a b per point
+        ab_cam = np.stack([np.bincount(obs_image, a * b[:, k], n_images) for k in range(3)], 1)
+        S = -(A.multiply(inv[None, :]) @ A.T).toarray()
+        S[np.diag_indices(n_images)] += np.bincount(obs_image, a, n_images)
+        g = -ab_cam + A @ (B * inv[:, None])
+        c = np.zeros((n_images, 3))
+        c[free] = np.linalg.solve(S[np.ix_(free, free)] + 1e-12 * np.eye(free.sum()), g[free])
+        X = (A.T @ c + B) * inv[:, None]
+        diff = X[obs_point] - c[obs_image]
+        d = np.maximum((diff * bearings).sum(1) / np.maximum((diff**2).sum(1), 1e-18), 1e-6)
+        # the scale is a gauge: keep the median scale at 1
+        s = np.median(d)
+        d, c, X, diff = d / s, c * s, X * s, diff * s
+        r = np.linalg.norm(d[:, None] * diff - bearings, axis=1)
+        w = 1.0 / (1.0 + (r / scale) ** 2)
+        cost = float(np.sum(scale**2 * np.log1p((r / scale) ** 2)))
+        if it > 10 and previous - cost < 1e-5 * max(previous, 1e-12):
+            break
+        previous = cost
+    diff = X[obs_point] - c[obs_image]
+    cos = (diff * bearings).sum(1) / np.maximum(np.linalg.norm(diff, axis=1), 1e-18)
+    return c, X, np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+class GlobalMapper:
+    """``sfm.mapper = global``; the incremental mapper's helpers (tracks, triangulation, BA, filtering)
+    build and refine the one model. Same input and result as ``IncrementalMapper``."""
+
+    def __init__(self, data: SfmInput, options: SfmOptions, log: logging.Logger | None = None, progress=None):
+        self.data = data
+        self.opt = options
+        self.log = log or logging.getLogger("recon.sfm")
+        self.progress = progress
+        self.refiner = IncrementalMapper(data, options, log)
+        self.n_images = len(data.keypoints)
+        self._part: list[int] = []  # the images of the view graph's part being reconstructed
+
+    def run(self) -> SfmResult:
+        unified = self.data.camera_unified.copy()
+        for attempt in range(2):
+            model, reasons = self._poses(unified)
+            if model is None:
+                break
+            self.refiner.coarse_refine(model, COARSE_FACTORS)
+            self.refiner.refine_merged(model)
+            moved = np.abs(model.unified[:, :2] - unified[:, :2]).max() / unified[:, :2].max()
+            if moved <= 0.02 or attempt == 1:
+                break
+            self.log.info(f"[sfm] global: focal moved {100 * moved:.0f} % in bundle adjustment; "
+                          "relative rotations again with the refined intrinsics")
+            unified = model.unified.copy()
+        if model is not None:
+            lost = set(self._part) - set(model.R)
+            reasons.update({i: "too few points agree with its global pose" for i in lost})
+            if self.progress:
+                self.progress(len(model.R))
+        models = [model] if model is not None and len(model.R) >= self.opt.min_model_size else []
+        registered = set(model.R) if models else set()
+        unregistered = {i: reasons.get(i, "not in the reconstructed part of the view graph")
+                        for i in range(self.n_images) if i not in registered}
+        failure = "" if models else (next(iter(reasons.values()), "") or "the view graph has no connected part")
+        return SfmResult(models, self.refiner.tracks, unregistered, failure=failure)
+
+    def _poses(self, unified: np.ndarray) -> tuple[Model | None, dict]:
+        """Steps 1–3: a model of poses only (no points), and why images are left out."""
+        n = self.n_images
+        pairs = relative_rotations(self.data, unified, self.opt.global_min_pair_inliers, self.opt.max_reproj_error)
+        if not pairs:
+            return None, {i: "no verified pair with a relative pose" for i in range(n)}
+        R, covered, (I, J, errors) = average_rotations(n, pairs)
+        good = errors <= self.opt.global_max_rotation_error_deg
+        self.log.info(f"[sfm] global: rotations of {covered.sum()} images averaged over {len(I)} pairs "
+                      f"(median error {np.median(errors):.2f}°, {int((~good).sum())} pairs dropped)")
+        graph = coo_matrix((np.ones(good.sum()), (I[good], J[good])), shape=(n, n))
+        _, labels = connected_components(graph, directed=False)
+        sizes = np.bincount(labels[covered], minlength=labels.max() + 1)
+        part = np.nonzero(covered & (labels == np.argmax(sizes)))[0]
+        self._part = [int(i) for i in part]
+        reasons = {int(i): "its relative rotations disagree with the averaged ones" for i in np.nonzero(covered)[0]
+                   if int(i) not in self._part}
+        reasons.update({int(i): "no pair of it has a relative pose" for i in np.nonzero(~covered)[0]})
+        if len(part) < 2:
+            return None, reasons
+        centres = self._positions(R, part, unified)
+        model = Model(unified.copy())
+        for i in part:
+            model.R[int(i)] = R[i]
+            model.t[int(i)] = -R[i] @ centres[i]
+        return model, reasons
+
+    def _positions(self, R: np.ndarray, part: np.ndarray, unified: np.ndarray) -> np.ndarray:
+        """Camera centres (n_images, 3) of the images in ``part``, by global positioning over the
+        tracks seen by at least two of them."""
+        tracks = self.refiner.tracks
+        in_part = np.zeros(self.n_images, bool)
+        in_part[part] = True
+        rows = np.nonzero(in_part[tracks.flat[:, 0]])[0]
+        owner = np.searchsorted(tracks.start, rows, side="right") - 1
+        seen = np.bincount(owner, minlength=len(tracks.elements))
+        keep = seen[owner] >= 2
+        rows, owner = rows[keep], owner[keep]
+        point_ids, point = np.unique(owner, return_inverse=True)
+        images, kp = tracks.flat[rows, 0], tracks.flat[rows, 1]
+        bearings = np.empty((len(rows), 3))
+        for i in np.unique(images):
+            mine = images == i
+            uv = unproject(self.data.keypoints[i][kp[mine]], unified[self.data.image_camera[i]])
+            rays = np.c_[uv, np.ones(len(uv))] @ R[i]  # world-frame directions: R_i^T x
+            bearings[mine] = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        centres, _, angles = global_positions(bearings, images, point, self.n_images, len(point_ids))
+        self.log.info(f"[sfm] global: positions of {len(part)} images and {len(point_ids)} points from "
+                      f"{len(rows)} bearings (median angular residual {np.median(angles):.2f}°)")
+        return centres
