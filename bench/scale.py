@@ -2,16 +2,16 @@
 
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
     python bench/scale.py --sequence N [--cluster-size C]   (cluster-split SfM only; default 200, 50)
-    python bench/scale.py --mapping 50,100,200,400         (mapping time against COLMAP's, by N)
+    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial]   (mapping time by N)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
 executor and worker count, and the speed-up over one local worker; then the cluster-split SfM
 against the unsplit mapper on a synthetic N-image street sequence (``recon/synthetic/tracks.py``):
 wall time, images registered and pose accuracy against the true cameras.
 
-``--mapping``: the same synthetic sequence at each N, written to a COLMAP database; our incremental
-mapper, pycolmap's incremental mapper and pycolmap's global mapper (GLOMAP) each read it in a fresh
-process. Prints per N and side the mapping wall time (database read included, imports not), the
+``--mapping``: a synthetic scene at each N (``recon/synthetic/tracks.py``: the street sequence, or
+an aerial survey grid), written to a COLMAP database; our incremental and global mappers, pycolmap's
+incremental mapper and pycolmap's global mapper (GLOMAP) each read it in a fresh process. Prints per N and side the mapping wall time (database read included, imports not), the
 process's peak RSS, the images registered in the largest model and AUC@1/5/10 against the true
 cameras; then the growth exponent of each side's time (least-squares slope of log time on log N,
 over N ≥ 100) and our time over COLMAP's incremental one. One local worker runs in-process
@@ -89,13 +89,17 @@ def sequence_sfm(n_images: int, cluster_size: int, workers: int = 2) -> None:
     print(f"split / unsplit wall time: {rows['split'] / rows['unsplit']:.2f}")
 
 
-def write_sequence_database(n_images: int, path: Path):
-    """The synthetic sequence's keypoints and verified matches as a COLMAP database; the true poses."""
+def write_synthetic_database(scene: str, n_images: int, path: Path):
+    """A synthetic scene's keypoints and verified matches as a COLMAP database; the true poses."""
+    from dataclasses import replace
+
+    import cv2
+
     from recon.camera.projection import from_unified
     from recon.io.database import Database
-    from recon.synthetic.tracks import HEIGHT, WIDTH, sequence_input
+    from recon.synthetic.tracks import HEIGHT, WIDTH, aerial_input, sequence_input
 
-    data, R, t = sequence_input(n_images)
+    data, R, t = (aerial_input if scene == "aerial" else sequence_input)(n_images)
     with Database(path) as db:
         camera = db.add_camera(data.camera_models[0], WIDTH, HEIGHT,
                                from_unified(data.camera_models[0], data.camera_unified[0]), prior_focal_length=False)
@@ -105,6 +109,12 @@ def write_sequence_database(n_images: int, path: Path):
             db.write_features(image_id, np.c_[kp, shapes], np.zeros((len(kp), 128), np.uint8))
         for (i, j), g in data.geometries.items():
             db.write_matches(ids[i], ids[j], g.inliers)
+            # the fundamental matrix a verification would store (GLOMAP's view graph starts from it)
+            x1, x2 = data.keypoints[i][g.inliers[:, 0]], data.keypoints[j][g.inliers[:, 1]]
+            cv2.setRNGSeed(i * 100003 + j)
+            F, _ = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, 2.0, 0.9999)
+            if F is not None and F.shape == (3, 3):
+                g = replace(g, F=F)
             db.write_two_view_geometry(ids[i], ids[j], g)
     return {f"{i:04d}.png": (R[i], t[i]) for i in range(n_images)}
 
@@ -114,15 +124,18 @@ def map_side(side: str, database: str, out: str) -> dict:
     from recon.executor import peak_rss_mb
     from recon.io.database import Database
 
-    if side == "recon":
+    if side.startswith("recon"):
         from recon.config import SfmOptions
+        from recon.sfm.global_mapper import GlobalMapper
         from recon.sfm.mapper import IncrementalMapper
         from recon.stages.sfm import load_input
 
         start = time.perf_counter()
         with Database(Path(database), readonly=True) as db:
             data, images, _ = load_input(db)
-        model = max(IncrementalMapper(data, SfmOptions(max_cluster_size=0)).run().models, key=lambda m: len(m.R))
+        mapper = GlobalMapper if side == "recon-global" else IncrementalMapper
+        result = mapper(data, SfmOptions(max_cluster_size=0, mapper=side.removeprefix("recon-"))).run()
+        model = max(result.models, key=lambda m: len(m.R))
         wall = time.perf_counter() - start
         poses = {images[i].name: (model.R[i], model.t[i]) for i in model.R}
     else:
@@ -141,21 +154,22 @@ def map_side(side: str, database: str, out: str) -> dict:
     return {"wall_s": wall, "peak_rss_mb": peak_rss_mb(), "poses": poses}
 
 
-def mapping_scale(sizes: list[int]) -> None:
+def mapping_scale(sizes: list[int], scene: str) -> None:
     """Mapping time by N: ours against pycolmap's incremental and global mappers (module docstring)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     from recon.eval.poses import evaluate_poses
 
-    sides = ("recon", "colmap", "glomap")
+    sides = ("recon-incremental", "colmap", "recon-global", "glomap")
+    print(f"synthetic {scene}, mapping only: each side reads the same database in a fresh process")
     times = {s: {} for s in sides}
-    print(f"{'N':>4} {'side':<7} {'map s':>8} {'peak MiB':>8} {'registered':>10} {'AUC@1':>6} {'AUC@5':>6} "
+    print(f"{'N':>4} {'side':<17} {'map s':>8} {'peak MiB':>8} {'registered':>10} {'AUC@1':>6} {'AUC@5':>6} "
           f"{'AUC@10':>6} {'rot° med':>8}")
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
-            database = Path(tmp) / f"sequence_{n}.db"
-            gt = write_sequence_database(n, database)
+            database = Path(tmp) / f"{scene}_{n}.db"
+            gt = write_synthetic_database(scene, n, database)
             for side in sides:
                 with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
                     run = pool.submit(map_side, side, str(database), str(Path(tmp) / f"{side}_{n}")).result()
@@ -163,9 +177,11 @@ def mapping_scale(sizes: list[int]) -> None:
                 m = evaluate_poses(run["poses"], gt) if len(run["poses"]) >= 3 else None
                 auc = (f"{m['auc1']:>6.1f} {m['auc5']:>6.1f} {m['auc10']:>6.1f} {m['rot_err_deg_median']:>8.3f}"
                        if m else f"{'-':>6} {'-':>6} {'-':>6} {'-':>8}")
-                print(f"{n:>4} {side:<7} {run['wall_s']:>8.1f} {run['peak_rss_mb']:>8.0f} "
+                print(f"{n:>4} {side:<17} {run['wall_s']:>8.1f} {run['peak_rss_mb']:>8.0f} "
                       f"{len(run['poses']):>6}/{n:<3} {auc}", flush=True)
-            print(f"{n:>4} recon / colmap mapping time: {times['recon'][n] / times['colmap'][n]:.2f}", flush=True)
+            print(f"{n:>4} mapping time, ours over pycolmap's: incremental "
+                  f"{times['recon-incremental'][n] / times['colmap'][n]:.2f}, global "
+                  f"{times['recon-global'][n] / times['glomap'][n]:.2f}", flush=True)
     large = [n for n in sizes if n >= 100]
     if len(large) >= 2:
         for side in sides:
@@ -175,7 +191,9 @@ def mapping_scale(sizes: list[int]) -> None:
 
 def main() -> int:
     if sys.argv[1:2] == ["--mapping"]:
-        mapping_scale([int(n) for n in (sys.argv[2] if len(sys.argv) > 2 else "50,100,200,400").split(",")])
+        sizes = sys.argv[2] if len(sys.argv) > 2 and not sys.argv[2].startswith("--") else "50,100,200,400"
+        scene = sys.argv[sys.argv.index("--scene") + 1] if "--scene" in sys.argv else "sequence"
+        mapping_scale([int(n) for n in sizes.split(",")], scene)
         return 0
     if sys.argv[1:2] == ["--sequence"]:
         n = int(sys.argv[2]) if len(sys.argv) > 2 else 200

@@ -6,9 +6,11 @@ A dataset folder holds its images (in ``images/`` or at the top) and optionally 
 (Middlebury ``*_par.txt`` or Strecha ``gt_dense_cameras/``). Prints per dataset and side: images
 registered (largest model), AUC@5 and median rotation error against the ground truth, mean
 reprojection error, the median rotation difference from our model, wall time, mapping time (our sfm
-stage, COLMAP's mapper), peak memory, and the ratios: on recon's row our features → sparse over
-COLMAP's pipeline, on the row of COLMAP on our matches our sfm stage over COLMAP's mapper. The COLMAP sides are those of ``recon check-colmap``: its mapper on
-our database, and its own pipeline (SIFT at our processing size, exhaustive matching, mapping).
+stage, COLMAP's mappers), peak memory, and the ratios: on recon's row our features → sparse over
+COLMAP's pipeline, on the rows of the mappers on our matches our sfm stage over theirs. The COLMAP
+sides are those of ``recon check-colmap``: its incremental and global (GLOMAP) mappers on our
+database, and its own pipeline (SIFT at our processing size, exhaustive matching, mapping).
+``--set sfm.mapper=global`` runs our global mapper.
 """
 
 from __future__ import annotations
@@ -64,19 +66,20 @@ def main() -> None:
     compile_recon()
     print(f"{'dataset':<20} {'side':<22} {'images':>7} {'AUC@5':>6} {'rot° med':>9} {'reproj px':>9} "
           f"{'vs recon rot° med':>17} {'wall s':>7} {'map s':>6} {'MiB':>6} {'ratio':>6}")
-    names = {"recon": "recon", "same_matches": "COLMAP (our matches)", "full": "COLMAP (own pipeline)"}
+    names = {"recon": "recon", "same_matches": "COLMAP (our matches)", "global_same_matches": "GLOMAP (our matches)",
+             "full": "COLMAP (own pipeline)"}
     for dataset in args.datasets:
         images, gt = images_of(dataset), ground_truth(dataset)
         n = len([p for p in images.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".tif", ".tiff")])
         with tempfile.TemporaryDirectory() as tmp:
             ws, options = run_recon(images, Path(tmp), workers, args.overrides)
             record = check_colmap(ws, options, gt)
-        for side in ("recon", "same_matches", "full"):
+        for side in ("recon", "same_matches", "global_same_matches", "full"):
             e = record[side]
             g = e.get("vs_gt", {})
             c = e.get("comparison", {})
-            # recon's row: features → sparse over COLMAP's pipeline; COLMAP on our matches: our sfm
-            # stage over COLMAP's mapper on the same database
+            # recon's row: features → sparse over COLMAP's pipeline; a mapper on our matches: our sfm
+            # stage over that mapper on the same database
             ratio = record["full" if side == "recon" else side].get("time_ratio") if side != "full" else None
             print(f"{dataset.name:<20} {names[side]:<22} {e.get('registered', 0):>3}/{n:<3} {fmt(g.get('auc5'), '6.1f')} "
                   f"{fmt(g.get('rot_err_deg_median'), '9.3f')} {fmt(e.get('mean_reprojection_error'), '9.3f')} "

@@ -11,14 +11,15 @@ from recon.cli.common import add_workspace_argument
 def register(sub) -> None:
     chk = sub.add_parser(
         "check-colmap", help="compare a workspace's sparse model with COLMAP's on the same images",
-        description="Run pycolmap's incremental mapper on the workspace's own database (same features and "
-                    "matches) and pycolmap's full CPU pipeline on the same images, and compare each with "
+        description="Run pycolmap's incremental mapper and its global mapper (GLOMAP) on the workspace's own "
+                    "database (same features and matches) and pycolmap's full CPU pipeline on the same images, "
+                    "and compare each with "
                     "sparse/0: registered images, points, track length, reprojection error, per-image rotation "
                     "and centre differences after alignment, relative-pose AUC, time and memory. Writes "
                     "WORKSPACE/check/colmap.json.")
     add_workspace_argument(chk)
     chk.add_argument("--gt", type=Path, help="ground-truth cameras (as for `eval poses --gt`): score all sides")
-    chk.add_argument("--only", choices=("same-matches", "full"), help="run one COLMAP side only")
+    chk.add_argument("--only", choices=("same-matches", "global-same-matches", "full"), help="run one COLMAP side only")
     chk.add_argument("--strict", action="store_true",
                      help="exit 3 when a disagreement is flagged (rotation > 1 degree, or a registration difference)")
     chk.add_argument("--json", action="store_true", help="print the JSON record")

@@ -165,9 +165,9 @@ def _check(ws) -> str:
     record = read_json(ws.check_dir / "colmap.json")
     if record is None:
         return "<p>Not run (<code>recon check-colmap WORKSPACE</code>, or <code>check_colmap = true</code>).</p>"
-    from recon.stages.check import format_table
+    from recon.stages.check import SIDES, format_table
 
-    sides = tuple(s for s in ("same_matches", "full") if s in record)
+    sides = tuple(s for s in SIDES if s in record)
     return f"<pre>{html.escape(format_table(record, sides))}</pre>"
 
 

@@ -1,21 +1,23 @@
 """Global SfM: rotation averaging, then all camera centres and points at once, then our bundle adjustment.
 
-1. View graph: the relative rotation of each verified pair from the essential matrix of its inliers
-   (normalised by the current intrinsics, MAGSAC), pairs with fewer than ``min_pair_inliers`` left out.
+1. View graph: the relative rotation of each verified pair from its essential matrix (its verified
+   fundamental or essential matrix through the current intrinsics, else estimated from its
+   inliers), pairs with fewer than ``global_min_pair_inliers`` in front left out.
 2. Rotation averaging: the maximum spanning tree (weights: inliers) gives a first estimate, then
    iteratively reweighted least squares on the tangent-space residuals of all pairs (an L1 start,
    then Geman–McClure weights, as Chatterjee and Govindu). Pairs whose rotation then disagrees by
    more than ``max_rotation_error_deg`` are dropped, and the largest connected part is kept.
 3. Global positioning (the formulation GLOMAP published, Pan et al. 2024): camera centres c_i,
    track points X_k and one scale d per observation minimise Σ ρ(‖d (X_k − c_i) − v_ik‖) over the
-   world-frame unit bearings v_ik, from a random start. Solved by alternation: for fixed scales the
+   world-frame unit bearings v_ik, from all scales d = 1. Solved by alternation: for fixed scales the
    problem separates by axis and is linear (the points eliminated, a camera Laplacian solved), for
    fixed positions each scale is a clamped projection; Cauchy weights are refreshed each round.
 4. The model: two passes of triangulation and global BA at 8× and 2× the reprojection thresholds
    (global poses start a few tenths of a degree off, too far for 4 px), then every track
-   triangulated robustly, global BA, retriangulation and the final BA
-   (``IncrementalMapper.refine_merged``). Where that moved a focal length by more than 2 %, steps
-   1–4 run once more from the refined intrinsics (priors from the image size alone can be 2× off).
+   triangulated robustly, global BA and retriangulation (``IncrementalMapper.refine_merged``).
+   Where that moved a focal length by more than 2 %, steps 1–4 run again from the refined
+   intrinsics, up to three rounds, before the final BA (priors from the image size alone
+   can be 2× off, and the relative rotations are only as good as the focal they are seen through).
 
 Poses are ``cam_from_world``; angles in degrees; bearings unit vectors.
 """
@@ -39,10 +41,16 @@ from recon.config import SfmOptions
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 
 COARSE_FACTORS = (8.0, 2.0)  # step 4's first passes: thresholds × these
+MAX_ROUNDS = 3  # steps 1–4 again while the focal moves by more than 2 %
 
 
 def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, max_error_px: float) -> dict:
-    """(i, j) → (R_ij = cam_j_from_cam_i rotation, inliers) for the pairs whose essential matrix holds."""
+    """(i, j) → (R_ij = cam_j_from_cam_i rotation, inliers in front) for the pairs whose relative pose holds.
+
+    The essential matrix is the pair's verified fundamental matrix (or its essential matrix, through
+    the prior intrinsics it was verified with) seen through the current intrinsics, E = K_jᵀ F K_i
+    (exact where there is no distortion), else estimated from the inliers (MAGSAC); the pose is the
+    decomposition most inliers lie in front of."""
     normalised = {}
 
     def rays(i, idx):
@@ -50,20 +58,54 @@ def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, ma
             normalised[i] = unproject(data.keypoints[i], unified[data.image_camera[i]])
         return normalised[i][idx]
 
+    def K(params, i):
+        fx, fy, cx, cy = params[data.image_camera[i], :4]
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
     out = {}
     for (i, j), g in sorted(data.geometries.items()):
         if len(g.inliers) < min_inliers:
             continue
         n1, n2 = rays(i, g.inliers[:, 0].astype(int)), rays(j, g.inliers[:, 1].astype(int))
-        focal = unified[data.image_camera[[i, j]], :2].mean()
-        cv2.setRNGSeed(i * 100003 + j)
-        E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.USAC_MAGSAC, 0.9999, max_error_px / focal)
-        if E is None or E.shape != (3, 3):
-            continue
-        count, R, _, pose_mask = cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask)
+        F = g.F
+        if F is None and g.E is not None:
+            prior = data.camera_unified
+            F = np.linalg.inv(K(prior, j)).T @ g.E @ np.linalg.inv(K(prior, i))
+        if F is not None:
+            E = K(unified, j).T @ F @ K(unified, i)
+        else:
+            focal = unified[data.image_camera[[i, j]], :2].mean()
+            cv2.setRNGSeed(i * 100003 + j)
+            E, _ = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.USAC_MAGSAC, 0.9999, max_error_px / focal)
+            if E is None or E.shape != (3, 3):
+                continue
+        R, count = _pose_in_front(E, n1, n2)
         if count >= min_inliers:
-            out[(i, j)] = (R, int(count))
+            out[(i, j)] = (R, count)
     return out
+
+
+def _pose_in_front(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, sample: int = 200) -> tuple[np.ndarray, int]:
+    """The rotation of the decomposition of E that puts most correspondences (normalised, up to
+    ``sample`` of them, evenly spaced) in front of both cameras, and that count scaled to all."""
+    step = max(1, len(x1) // sample)
+    a = np.c_[x1[::step], np.ones(len(x1[::step]))]
+    b = np.c_[x2[::step], np.ones(len(x2[::step]))]
+    R1, R2, t = cv2.decomposeEssentialMat(E)
+    best, best_count = R1, -1
+    for R, tt in ((R1, t), (R1, -t), (R2, t), (R2, -t)):
+        # depths z1, z2 with z2 b = z1 R a + t, least squares per correspondence
+        Ra = a @ R.T
+        A = np.stack([Ra, -b], axis=2)  # (n, 3, 2)
+        AtA = np.einsum("nki,nkj->nij", A, A)
+        Atb = -np.einsum("nki,k->ni", A, tt.ravel())
+        det = AtA[:, 0, 0] * AtA[:, 1, 1] - AtA[:, 0, 1] * AtA[:, 1, 0]
+        z1 = (AtA[:, 1, 1] * Atb[:, 0] - AtA[:, 0, 1] * Atb[:, 1]) / np.where(det == 0, 1e-18, det)
+        z2 = (AtA[:, 0, 0] * Atb[:, 1] - AtA[:, 1, 0] * Atb[:, 0]) / np.where(det == 0, 1e-18, det)
+        count = int(((z1 > 0) & (z2 > 0)).sum())
+        if count > best_count:
+            best, best_count = R, count
+    return best, int(round(best_count * len(x1) / max(len(a), 1)))
 
 
 def average_rotations(n: int, pairs: dict, iterations: int = 100, sigma_deg: float = 5.0):
@@ -123,15 +165,13 @@ def average_rotations(n: int, pairs: dict, iterations: int = 100, sigma_deg: flo
 
 
 def global_positions(bearings: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray, n_images: int,
-                     n_points: int, iterations: int = 100, scale: float = 0.1, seed: int = 0):
+                     n_points: int, iterations: int = 100, scale: float = 0.1, scales: np.ndarray | None = None):
     """Camera centres (n_images, 3) and points (n_points, 3) from world-frame unit bearings of
     observations (image, point), minimising Σ ρ(‖d (X − c) − v‖) (module docstring, step 3); the
-    first image of the observations sits at the origin. Returns (centres, points, angular residual
-    per observation in degrees)."""
-    rng = np.random.default_rng(seed)
-    c = rng.uniform(-1, 1, (n_images, 3))
-    X = rng.uniform(-1, 1, (n_points, 3))
-    d = np.ones(len(obs_image))
+    first image of the observations sits at the origin. ``scales``: the d to start from (default 1:
+    every point at unit distance from its cameras, which the first solve turns into positions).
+    Returns (centres, points, angular residual per observation in degrees)."""
+    d = np.ones(len(obs_image)) if scales is None else np.asarray(scales, float)
     w = np.ones(len(obs_image))
     anchor = int(obs_image[0])
     free = np.bincount(obs_image, minlength=n_images) > 0
@@ -182,14 +222,16 @@ class GlobalMapper:
 
     def run(self) -> SfmResult:
         unified = self.data.camera_unified.copy()
-        for attempt in range(2):
-            model, reasons = self._poses(unified)
+        model = None
+        for attempt in range(MAX_ROUNDS):
+            model, reasons = self._poses(unified, model)
             if model is None:
                 break
             self.refiner.coarse_refine(model, COARSE_FACTORS)
-            self.refiner.refine_merged(model)
+            self.refiner.refine_merged(model, final=False)
             moved = np.abs(model.unified[:, :2] - unified[:, :2]).max() / unified[:, :2].max()
-            if moved <= 0.02 or attempt == 1:
+            if moved <= 0.02 or attempt == MAX_ROUNDS - 1:
+                self.refiner.final_bundle_adjustment(model)
                 break
             self.log.info(f"[sfm] global: focal moved {100 * moved:.0f} % in bundle adjustment; "
                           "relative rotations again with the refined intrinsics")
@@ -206,8 +248,9 @@ class GlobalMapper:
         failure = "" if models else (next(iter(reasons.values()), "") or "the view graph has no connected part")
         return SfmResult(models, self.refiner.tracks, unregistered, failure=failure)
 
-    def _poses(self, unified: np.ndarray) -> tuple[Model | None, dict]:
-        """Steps 1–3: a model of poses only (no points), and why images are left out."""
+    def _poses(self, unified: np.ndarray, previous: Model | None) -> tuple[Model | None, dict]:
+        """Steps 1–3: a model of poses only (no points), and why images are left out; ``previous``:
+        the last round's model, whose distances start the positioning."""
         n = self.n_images
         pairs = relative_rotations(self.data, unified, self.opt.global_min_pair_inliers, self.opt.max_reproj_error)
         if not pairs:
@@ -226,16 +269,16 @@ class GlobalMapper:
         reasons.update({int(i): "no pair of it has a relative pose" for i in np.nonzero(~covered)[0]})
         if len(part) < 2:
             return None, reasons
-        centres = self._positions(R, part, unified)
+        centres = self._positions(R, part, unified, previous)
         model = Model(unified.copy())
         for i in part:
             model.R[int(i)] = R[i]
             model.t[int(i)] = -R[i] @ centres[i]
         return model, reasons
 
-    def _positions(self, R: np.ndarray, part: np.ndarray, unified: np.ndarray) -> np.ndarray:
+    def _positions(self, R: np.ndarray, part: np.ndarray, unified: np.ndarray, previous: Model | None) -> np.ndarray:
         """Camera centres (n_images, 3) of the images in ``part``, by global positioning over the
-        tracks seen by at least two of them."""
+        tracks seen by at least two of them, started from ``previous``'s distances where it has them."""
         tracks = self.refiner.tracks
         in_part = np.zeros(self.n_images, bool)
         in_part[part] = True
@@ -252,7 +295,15 @@ class GlobalMapper:
             uv = unproject(self.data.keypoints[i][kp[mine]], unified[self.data.image_camera[i]])
             rays = np.c_[uv, np.ones(len(uv))] @ R[i]  # world-frame directions: R_i^T x
             bearings[mine] = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-        centres, _, angles = global_positions(bearings, images, point, self.n_images, len(point_ids))
+        scales = None
+        if previous is not None:
+            known = np.array([int(i) in previous.R for i in range(self.n_images)])
+            X = np.array([previous.points.get(int(p), np.full(3, np.nan)) for p in point_ids])[point]
+            C = np.array([-previous.R[i].T @ previous.t[i] if known[i] else np.full(3, np.nan)
+                          for i in range(self.n_images)])[images]
+            inverse = 1.0 / np.linalg.norm(X - C, axis=1)
+            scales = np.where(np.isfinite(inverse), inverse / np.nanmedian(inverse), 1.0)
+        centres, _, angles = global_positions(bearings, images, point, self.n_images, len(point_ids), scales=scales)
         self.log.info(f"[sfm] global: positions of {len(part)} images and {len(point_ids)} points from "
                       f"{len(rows)} bearings (median angular residual {np.median(angles):.2f}°)")
         return centres

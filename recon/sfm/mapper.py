@@ -512,14 +512,19 @@ class IncrementalMapper:
         self._finish(model, fixed)
         return model
 
-    def refine_merged(self, model: Model) -> None:
+    def refine_merged(self, model: Model, final: bool = True) -> None:
         """A model assembled from refined poses (merged clusters) or estimated ones (the global
-        mapper): triangulate every track, one global BA, retriangulate, and the final BA."""
+        mapper): triangulate every track, one global BA, retriangulate, and (``final``) the final BA."""
         fixed = {min(model.R)}
         self._retriangulate(model)
         self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
         self._retriangulate(model)
-        self._final_bundle_adjustment(model, fixed)
+        if final:
+            self.final_bundle_adjustment(model)
+
+    def final_bundle_adjustment(self, model: Model) -> None:
+        """The final BA of a model whose first image is the fixed one."""
+        self._final_bundle_adjustment(model, {min(model.R)})
 
     def coarse_refine(self, model: Model, factors: tuple[float, ...]) -> None:
         """For poses too far off for the usual thresholds (a global mapper's): per factor, triangulate

@@ -22,7 +22,8 @@ from recon import ReconError
 from recon.io.atomic import read_json, write_json
 from recon.io.colmap_model import write_reconstruction
 
-SIDES = ("same_matches", "full")
+# COLMAP's incremental mapper on our database, GLOMAP (pycolmap's global mapper) on it, COLMAP's own pipeline
+SIDES = ("same_matches", "global_same_matches", "full")
 
 
 def extract_and_match(database: Path, images: Path, workers: int, max_image_size: int | None = None,
@@ -43,14 +44,16 @@ def extract_and_match(database: Path, images: Path, workers: int, max_image_size
     pycolmap.match_exhaustive(str(database), matching_options=matching, device=pycolmap.Device.cpu)
 
 
-def _map(database: Path, images: Path, out: Path) -> bool:
-    """COLMAP's incremental mapper; writes the model with most images to ``out``; False if none."""
+def _map(database: Path, images: Path, out: Path, mapper: str = "incremental") -> bool:
+    """COLMAP's incremental mapper (or ``global``: GLOMAP); writes the model with most images to
+    ``out``; False if none."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
     tmp = out.parent / f".{out.name}.models"
     shutil.rmtree(tmp, ignore_errors=True)
-    models = pycolmap.incremental_mapping(str(database), str(images), str(tmp))
+    mapping = pycolmap.global_mapping if mapper == "global" else pycolmap.incremental_mapping
+    models = mapping(str(database), str(images), str(tmp))
     shutil.rmtree(out, ignore_errors=True)
     if models:
         best = max(models, key=lambda k: models[k].num_reg_images())
@@ -67,12 +70,12 @@ def _run_side(job: dict) -> dict:
     images, out = Path(job["images"]), Path(job["out"])
     database = out.parent / f"{out.name}.db"
     database.unlink(missing_ok=True)
-    if job["side"] == "same_matches":
+    if job["side"] in ("same_matches", "global_same_matches"):
         shutil.copyfile(job["database"], database)
     else:
         extract_and_match(database, images, job["workers"], job["max_image_size"], job["max_num_features"])
     mapping = time.perf_counter()
-    found = _map(database, images, out)
+    found = _map(database, images, out, "global" if job["side"] == "global_same_matches" else "incremental")
     end = time.perf_counter()
     return {"wall_s": end - start, "mapping_s": end - mapping, "peak_rss_mb": peak_rss_mb(), "model": found}
 
@@ -135,7 +138,7 @@ def check_colmap(ws, options, gt: Path | None = None, sides=SIDES, log=None) -> 
                 entry["vs_gt"] = _score(poses, gt_poses)
         else:
             entry.update(registered=0, comparison={"flagged": True, "reasons": ["COLMAP built no model"]})
-        # full: features → sparse model on both sides; same matches: our sfm stage against COLMAP's mapper
+        # full: features → sparse model on both sides; on our matches: our sfm stage against the mapper
         ours_s = record["recon"]["wall_s"] if side == "full" else record["recon"]["mapping_s"]
         theirs_s = entry["wall_s"] if side == "full" else entry["mapping_s"]
         entry["time_ratio"] = ours_s / theirs_s if ours_s and theirs_s else None
@@ -164,7 +167,8 @@ def format_table(record: dict, sides=SIDES) -> str:
 
     rows = [f"{'side':<22} {'images':>7} {'points':>7} {'track':>6} {'reproj':>7} {'rot° med':>8} "
             f"{'rot° max':>8} {'AUC@5':>6} {'GT AUC@5':>8} {'wall s':>7} {'map s':>6} {'ratio':>6} {'MiB':>6}"]
-    names = {"recon": "recon", "same_matches": "COLMAP (our matches)", "full": "COLMAP (own pipeline)"}
+    names = {"recon": "recon", "same_matches": "COLMAP (our matches)", "global_same_matches": "GLOMAP (our matches)",
+             "full": "COLMAP (own pipeline)"}
     for side in ("recon", *sides):
         e = record.get(side)
         if e is None:
@@ -177,8 +181,8 @@ def format_table(record: dict, sides=SIDES) -> str:
                     f"{f(c.get('auc5'), '.1f'):>6} {f(gt.get('auc5'), '.1f'):>8} {f(e.get('wall_s'), '.1f'):>7} "
                     f"{f(e.get('mapping_s'), '.1f'):>6} {f(e.get('time_ratio'), '.2f'):>6} "
                     f"{f(e.get('peak_rss_mb'), '.0f'):>6}")
-    rows.append("wall s: features → sparse model; map s: the mapping alone (our sfm stage, COLMAP's mapper); "
-                "ratio: ours / COLMAP's of the same column (full: wall s, our matches: map s)")
+    rows.append("wall s: features → sparse model; map s: the mapping alone (our sfm stage, the mapper); "
+                "ratio: ours / theirs of the same column (own pipeline: wall s, our matches: map s)")
     for side in sides:
         for reason in record.get(side, {}).get("comparison", {}).get("reasons", []):
             rows.append(f"FLAG vs {names[side]}: {reason}")
