@@ -183,6 +183,8 @@ class IncrementalMapper:
             Xr = np.linalg.svd(rows[refine][use[refine]].reshape(len(refine), 2 * count, 4))[2][:, -1]
             finite = np.abs(Xr[:, 3]) >= 1e-12
             refine, Xr = refine[finite], Xr[finite, :3] / Xr[finite, 3:]
+            if len(refine) == 0:  # every refined point at infinity
+                continue
             err, dep = self._obs_errors(model, np.repeat(Xr, count, axis=0), obs[refine][use[refine]])
             agree = ((err < self.opt.max_reproj_error) & (dep > 0)).reshape(len(refine), count).all(1)
             X_best[refine[agree]] = Xr[agree]
