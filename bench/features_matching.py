@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.installed import compile_recon
+from installed import compile_recon  # bench/ is on sys.path: `python bench/THIS.py`
 
 
 def ours(images: Path, work: Path, workers: int) -> tuple[float, int, int]:

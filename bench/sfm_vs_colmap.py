@@ -21,7 +21,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from bench.installed import compile_recon
+from installed import compile_recon  # bench/ is on sys.path: `python bench/THIS.py`
 
 
 def images_of(dataset: Path) -> Path:

@@ -41,6 +41,22 @@ def rotation_angle_deg(R) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def rotations_from_vectors(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of rotation vectors (n, 3) (axis × angle, radians; Rodrigues:
+    R = I + (sin θ / θ) [v]× + ((1 − cos θ) / θ²) [v]×², by their series below 1e-4 rad)."""
+    v = np.asarray(rotvec, float)
+    theta2 = (v**2).sum(1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1 - theta2 / 6, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24, (1 - np.cos(safe)) / safe**2)
+    K = np.zeros((len(v), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
 def skew(v) -> np.ndarray:
     """Cross-product matrix (3, 3) of a vector, or matrices (..., 3, 3) of a stack of vectors (..., 3)."""
     v = np.asarray(v, float)

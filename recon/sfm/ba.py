@@ -15,10 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
-from scipy.sparse.linalg import LinearOperator, cg
-from scipy.spatial.transform import Rotation
 
 from recon.camera.projection import project
+from recon.geometry import rotations_from_vectors
 from recon.sfm.ba_kernels import (
     cauchy_cost,
     linearize,
@@ -150,6 +149,8 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
                 if n_c <= options.dense_limit:
                     dc = cho_solve(cho_factor(S), rhs) if n_c else np.zeros(0)
                 else:
+                    from scipy.sparse.linalg import LinearOperator, cg
+
                     pre = 1.0 / np.maximum(np.diag(S), 1e-12)
                     dc, _ = cg(S, rhs, M=LinearOperator(S.shape, lambda x: pre * x), maxiter=500)
             except np.linalg.LinAlgError:
@@ -218,7 +219,7 @@ def _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col) -> None:
     var = np.nonzero(pose_col >= 0)[0]
     if len(var):
         d = dc[pose_col[var, None] + np.arange(6)]
-        dR = Rotation.from_rotvec(d[:, :3]).as_matrix()
+        dR = rotations_from_vectors(d[:, :3])
         p.R[var] = dR @ p.R[var]
         p.t[var] = np.einsum("nij,nj->ni", dR, p.t[var]) + d[:, 3:]
     for c in np.nonzero(intr_k)[0]:

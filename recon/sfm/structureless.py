@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 
 from recon.geometry import skew
 
@@ -147,5 +146,8 @@ def _refine(R, t, c: Correspondences, in3, in2, focal: float):
 
     if len(sub.X) * 2 + len(sub.x_new) < 6:
         return R, t
+    # only here, for the fallback: 0.13 s of the sfm stage's imports
+    from scipy.optimize import least_squares
+
     result = least_squares(residuals, np.r_[np.zeros(3), t], loss="cauchy", f_scale=1.0, max_nfev=50)
     return cv2.Rodrigues(result.x[:3])[0] @ R, result.x[3:]
