@@ -14,8 +14,8 @@ from recon.cli.info import print_info
 def register(sub) -> None:
     run = sub.add_parser("run", help="run the pipeline on a folder of images",
                          description="Run the pipeline stages in order (ingest → features → pairs → matches → "
-                                     "geometry → sfm → check → dense → fusion → mesh → export → report; check "
-                                     "only with check_colmap).")
+                                     "geometry → sfm → check → dense → fusion → mesh → export → texture → "
+                                     "report; check only with check_colmap, texture with texture.enabled).")
     add_run_arguments(run)
     run.set_defaults(func=command, imports_pycolmap=True)
 

@@ -6,7 +6,7 @@
 2. Rotation averaging: the maximum spanning tree (weights: inliers) gives a first estimate, then
    iteratively reweighted least squares on the tangent-space residuals of all pairs (an L1 start,
    then Geman–McClure weights, as Chatterjee and Govindu). Pairs whose rotation then disagrees by
-   more than ``max_rotation_error_deg`` are dropped, and the largest connected part is kept.
+   more than ``global_max_rotation_error_deg`` are dropped, and the largest connected part is kept.
 3. Global positioning (the formulation GLOMAP published, Pan et al. 2024): camera centres c_i,
    track points X_k and one scale d per observation minimise Σ ρ(‖d (X_k − c_i) − v_ik‖) over the
    world-frame unit bearings v_ik, from all scales d = 1. Solved by alternation: for fixed scales the
@@ -109,8 +109,9 @@ def _pose_in_front(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, sample: int = 
 
 
 def average_rotations(n: int, pairs: dict, iterations: int = 100, sigma_deg: float = 5.0):
-    """Rotations (n, 3, 3) cam_from_world (frame of the best-connected image) from relative ones, and
-    the images they cover (one connected part); pairs: (i, j) → (R_ij, weight)."""
+    """Rotations (n, 3, 3) cam_from_world (frame of the best-connected image) from relative ones
+    (pairs: (i, j) → (R_ij, weight)); returns them, the images they cover (the best-connected image's
+    connected part) and the covered pairs with their final disagreement: (I, J, degrees)."""
     keys = sorted(pairs)
     I = np.array([k[0] for k in keys])
     J = np.array([k[1] for k in keys])
@@ -140,7 +141,6 @@ def average_rotations(n: int, pairs: dict, iterations: int = 100, sigma_deg: flo
     col = -np.ones(n, int)
     col[free] = np.arange(len(free))
     sigma = np.radians(sigma_deg)
-    robust = np.ones(m)
     for it in range(iterations):
         E = np.einsum("mji,mjk,mkl->mil", R[J], Rij, R[I])
         e = Rotation.from_matrix(E).as_rotvec()
