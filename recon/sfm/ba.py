@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from recon.camera.projection import project
 from recon.geometry import rotations_from_vectors
 from recon.sfm.ba_kernels import (
     cauchy_cost,
@@ -61,19 +60,12 @@ class BAReport:
     history: list[float] = field(default_factory=list)
 
 
-def _cost(r2: np.ndarray, s2: float) -> float:
-    return float(s2 * np.log1p(r2 / s2).sum())
-
-
-def _residuals(p: BAProblem):
-    Xc = np.einsum("nij,nj->ni", p.R[p.obs_image], p.points[p.obs_point]) + p.t[p.obs_image]
-    pix = project(Xc, p.unified[p.image_camera[p.obs_image]])
-    return pix - p.obs_xy
-
-
 def total_cost(p: BAProblem, options: BAOptions | None = None) -> float:
+    """The problem's Cauchy cost, as ``solve`` minimises it."""
     s2 = (options or BAOptions()).loss_scale ** 2
-    return _cost((_residuals(p) ** 2).sum(1), s2)
+    return cauchy_cost(p.R, p.t, p.points, p.unified, np.ascontiguousarray(p.obs_image, np.int64),
+                       np.ascontiguousarray(p.obs_point, np.int64), np.ascontiguousarray(p.obs_xy, np.float64),
+                       np.ascontiguousarray(p.image_camera, np.int64), s2)
 
 
 def _camera_columns(p: BAProblem, pose_col, intr_col, intr_k, n_c: int) -> np.ndarray:
@@ -131,7 +123,7 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     r, Jc, Jp = np.empty((N, 2)), np.empty((N, 2, d)), np.empty((N, 2, 3))
 
     def cost_now() -> float:
-        return cauchy_cost(p.R, p.t, p.points, p.unified, oi, op, obs_xy, image_camera, s2)
+        return total_cost(p, options)
 
     cost = cost_now()
     report = BAReport(cost, cost, 0, 0.0, [cost])

@@ -25,6 +25,7 @@ Poses are ``cam_from_world``; angles in degrees; bearings unit vectors.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -44,19 +45,28 @@ COARSE_FACTORS = (8.0, 2.0)  # step 4's first passes: thresholds × these
 MAX_ROUNDS = 3  # steps 1–4 again while the focal moves by more than 2 %
 
 
-def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, max_error_px: float) -> dict:
+def normalised_keypoints(data: SfmInput, unified: np.ndarray) -> Callable[[int], np.ndarray]:
+    """image → its keypoints' normalised coordinates through ``unified``, each image unprojected once."""
+    cache: dict[int, np.ndarray] = {}
+
+    def of(i: int) -> np.ndarray:
+        if i not in cache:
+            cache[i] = unproject(data.keypoints[i], unified[data.image_camera[i]])
+        return cache[i]
+
+    return of
+
+
+def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, max_error_px: float,
+                       normalised: Callable[[int], np.ndarray] | None = None) -> dict:
     """(i, j) → (R_ij = cam_j_from_cam_i rotation, inliers in front) for the pairs whose relative pose holds.
 
     The essential matrix is the pair's verified fundamental matrix (or its essential matrix, through
     the prior intrinsics it was verified with) seen through the current intrinsics, E = K_jᵀ F K_i
     (exact where there is no distortion), else estimated from the inliers (MAGSAC); the pose is the
-    decomposition most inliers lie in front of."""
-    normalised = {}
-
-    def rays(i, idx):
-        if i not in normalised:
-            normalised[i] = unproject(data.keypoints[i], unified[data.image_camera[i]])
-        return normalised[i][idx]
+    decomposition most inliers lie in front of. ``normalised``: ``normalised_keypoints(data, unified)``,
+    to share its unprojections."""
+    normalised = normalised or normalised_keypoints(data, unified)
 
     def K(params, i):
         fx, fy, cx, cy = params[data.image_camera[i], :4]
@@ -66,7 +76,7 @@ def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, ma
     for (i, j), g in sorted(data.geometries.items()):
         if len(g.inliers) < min_inliers:
             continue
-        n1, n2 = rays(i, g.inliers[:, 0].astype(int)), rays(j, g.inliers[:, 1].astype(int))
+        n1, n2 = normalised(i)[g.inliers[:, 0].astype(int)], normalised(j)[g.inliers[:, 1].astype(int)]
         F = g.F
         if F is None and g.E is not None:
             prior = data.camera_unified
@@ -218,7 +228,6 @@ class GlobalMapper:
         self.progress = progress
         self.refiner = IncrementalMapper(data, options, log)
         self.n_images = len(data.keypoints)
-        self._part: list[int] = []  # the images of the view graph's part being reconstructed
 
     def run(self) -> SfmResult:
         unified = self.data.camera_unified.copy()
@@ -227,6 +236,7 @@ class GlobalMapper:
             model, reasons = self._poses(unified, model)
             if model is None:
                 break
+            part = set(model.R)  # the view graph's part being reconstructed
             self.refiner.coarse_refine(model, COARSE_FACTORS)
             self.refiner.refine_merged(model, final=False)
             moved = np.abs(model.unified[:, :2] - unified[:, :2]).max() / unified[:, :2].max()
@@ -237,7 +247,7 @@ class GlobalMapper:
                           "relative rotations again with the refined intrinsics")
             unified = model.unified.copy()
         if model is not None:
-            lost = set(self._part) - set(model.R)
+            lost = part - set(model.R)
             reasons.update({i: "too few points agree with its global pose" for i in lost})
             if self.progress:
                 self.progress(len(model.R))
@@ -252,7 +262,9 @@ class GlobalMapper:
         """Steps 1–3: a model of poses only (no points), and why images are left out; ``previous``:
         the last round's model, whose distances start the positioning."""
         n = self.n_images
-        pairs = relative_rotations(self.data, unified, self.opt.global_min_pair_inliers, self.opt.max_reproj_error)
+        normalised = normalised_keypoints(self.data, unified)
+        pairs = relative_rotations(self.data, unified, self.opt.global_min_pair_inliers, self.opt.max_reproj_error,
+                                   normalised)
         if not pairs:
             return None, {i: "no verified pair with a relative pose" for i in range(n)}
         R, covered, (I, J, errors) = average_rotations(n, pairs)
@@ -262,23 +274,25 @@ class GlobalMapper:
         graph = coo_matrix((np.ones(good.sum()), (I[good], J[good])), shape=(n, n))
         _, labels = connected_components(graph, directed=False)
         sizes = np.bincount(labels[covered], minlength=labels.max() + 1)
-        part = np.nonzero(covered & (labels == np.argmax(sizes)))[0]
-        self._part = [int(i) for i in part]
-        reasons = {int(i): "its relative rotations disagree with the averaged ones" for i in np.nonzero(covered)[0]
-                   if int(i) not in self._part}
+        in_part = covered & (labels == np.argmax(sizes))
+        part = np.nonzero(in_part)[0]
+        reasons = {int(i): "its relative rotations disagree with the averaged ones"
+                   for i in np.nonzero(covered & ~in_part)[0]}
         reasons.update({int(i): "no pair of it has a relative pose" for i in np.nonzero(~covered)[0]})
         if len(part) < 2:
             return None, reasons
-        centres = self._positions(R, part, unified, previous)
+        centres = self._positions(R, part, normalised, previous)
         model = Model(unified.copy())
         for i in part:
             model.R[int(i)] = R[i]
             model.t[int(i)] = -R[i] @ centres[i]
         return model, reasons
 
-    def _positions(self, R: np.ndarray, part: np.ndarray, unified: np.ndarray, previous: Model | None) -> np.ndarray:
+    def _positions(self, R: np.ndarray, part: np.ndarray, normalised: Callable[[int], np.ndarray],
+                   previous: Model | None) -> np.ndarray:
         """Camera centres (n_images, 3) of the images in ``part``, by global positioning over the
-        tracks seen by at least two of them, started from ``previous``'s distances where it has them."""
+        tracks seen by at least two of them (``normalised``: image → normalised keypoints), started
+        from ``previous``'s distances where it has them."""
         tracks = self.refiner.tracks
         in_part = np.zeros(self.n_images, bool)
         in_part[part] = True
@@ -292,7 +306,7 @@ class GlobalMapper:
         bearings = np.empty((len(rows), 3))
         for i in np.unique(images):
             mine = images == i
-            uv = unproject(self.data.keypoints[i][kp[mine]], unified[self.data.image_camera[i]])
+            uv = normalised(int(i))[kp[mine]]
             rays = np.c_[uv, np.ones(len(uv))] @ R[i]  # world-frame directions: R_i^T x
             bearings[mine] = rays / np.linalg.norm(rays, axis=1, keepdims=True)
         scales = None

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -37,6 +38,18 @@ class SfmInput:
     camera_models: list[int]  # COLMAP model id per camera
     camera_unified: np.ndarray  # (n_cameras, 8) initial intrinsics
     geometries: dict  # (i, j) image indices -> recon.io.database.TwoViewGeometry (inliers index i, j)
+
+    @cached_property
+    def _flat_keypoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every image's keypoints in one (N, 2) array, and where each image's start."""
+        offset = np.concatenate([[0], np.cumsum([len(k) for k in self.keypoints])]).astype(np.int64)
+        flat = np.concatenate(self.keypoints) if self.keypoints else np.zeros((0, 2))
+        return flat.astype(np.float64), offset
+
+    def pixels(self, elements: np.ndarray) -> np.ndarray:
+        """Keypoint pixels (n, 2) of rows (image index, keypoint index)."""
+        flat, offset = self._flat_keypoints
+        return flat[offset[elements[:, 0]] + elements[:, 1]]
 
 
 @dataclass
@@ -70,8 +83,6 @@ class IncrementalMapper:
         self.n_images = len(data.keypoints)
         self.tracks = build_tracks([len(k) for k in data.keypoints],
                                    {k: g.inliers for k, g in data.geometries.items()})
-        self.keypoint_offset = np.concatenate([[0], np.cumsum([len(k) for k in data.keypoints])]).astype(np.int64)
-        self.all_keypoints = (np.concatenate(data.keypoints) if data.keypoints else np.zeros((0, 2))).astype(np.float64)
         self.normalised_cache: dict[tuple[int, bytes], np.ndarray] = {}
         free = set()
         if not options.fix_intrinsics:
@@ -103,19 +114,6 @@ class IncrementalMapper:
         has = np.zeros(len(self.tracks.elements), bool)
         has[np.fromiter(model.points, np.int64, len(model.points))] = True
         return has
-
-    def _active_rows(self, model: Model, point_ids: list) -> tuple[np.ndarray, np.ndarray]:
-        """Rows of ``tracks.flat`` of the points' active observations, and the position in
-        ``point_ids`` of each row's point."""
-        rows, owner = self.tracks.gather(np.asarray(point_ids, np.int64))
-        if not len(rows):
-            return rows, owner
-        active = np.concatenate([model.active[p] for p in point_ids])
-        return rows[active], owner[active]
-
-    def _pixels(self, elements: np.ndarray) -> np.ndarray:
-        """Keypoint pixels (n, 2) of rows (image index, keypoint index)."""
-        return self.all_keypoints[self.keypoint_offset[elements[:, 0]] + elements[:, 1]]
 
     def _triangulate(self, model: Model, tracks) -> int:
         """Robust triangulation of the tracks' registered observations; returns how many got a point.
@@ -209,7 +207,7 @@ class IncrementalMapper:
         t = np.stack([model.t[i] for i in images])[at]
         Xc = np.einsum("nij,nj->ni", R, np.broadcast_to(X, (len(imgs), 3))) + t
         pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
-        return np.linalg.norm(pix - self._pixels(elements), axis=1), Xc[:, 2]
+        return np.linalg.norm(pix - self.data.pixels(elements), axis=1), Xc[:, 2]
 
     # --- initialisation -------------------------------------------------------------------------
     def _initial_pair(self, excluded: set[int]):
@@ -377,7 +375,7 @@ class IncrementalMapper:
         img_index = np.full(self.n_images, -1)
         img_index[images] = np.arange(len(images))
         point_ids = list(model.points)
-        rows, owner = self._active_rows(model, point_ids)
+        rows, owner = self.tracks.active_rows(point_ids, model.active)
         if variable is not None:
             in_window = np.zeros(self.n_images, bool)
             in_window[list(variable)] = True
@@ -390,7 +388,7 @@ class IncrementalMapper:
         if not point_ids:
             return
         elements = self.tracks.flat[rows]
-        oi, op, xy = img_index[elements[:, 0]], owner, self._pixels(elements)
+        oi, op, xy = img_index[elements[:, 0]], owner, self.data.pixels(elements)
         var = np.array([(variable is None or img in variable) and img not in fixed for img in images])
         maps = self.final_maps if final else self.param_maps if refine_intrinsics else self.fixed_maps
         problem = BAProblem(
@@ -419,7 +417,7 @@ class IncrementalMapper:
         point_ids = [p for p in point_ids if p in model.points]
         if not point_ids:
             return
-        rows, owner = self._active_rows(model, point_ids)
+        rows, owner = self.tracks.active_rows(point_ids, model.active)
         el = self.tracks.flat[rows]
         X = np.stack([model.points[p] for p in point_ids])[owner]
         errors, depths = self._obs_errors(model, X, el)
@@ -568,7 +566,7 @@ class IncrementalMapper:
         tr = self.tracks.of_keypoint[image]
         tracks = np.unique(tr[tr >= 0])
         tracks = tracks[self._triangulated(model)[tracks]]
-        rows, _ = self._active_rows(model, [int(t) for t in tracks])
+        rows, _ = self.tracks.active_rows([int(t) for t in tracks], model.active)
         others = self.tracks.flat[rows, 0]
         others = others[others != image]
         # images in order of first appearance, then by count (a stable sort), as a dict tally gives

@@ -36,6 +36,14 @@ class Tracks:
         first = np.cumsum(counts) - counts
         return self.start[tracks][owner] + np.arange(int(counts.sum())) - first[owner], owner
 
+    def active_rows(self, tracks: list, active: dict) -> tuple[np.ndarray, np.ndarray]:
+        """``gather`` of the tracks' rows that ``active`` (track id → bool per element) keeps."""
+        rows, owner = self.gather(np.asarray(tracks, np.int64))
+        if not len(rows):
+            return rows, owner
+        keep = np.concatenate([active[t] for t in tracks])
+        return rows[keep], owner[keep]
+
 
 def _split_consistently(nodes: np.ndarray, edges: np.ndarray, node_image: np.ndarray) -> list[np.ndarray]:
     """Union-find over ``edges`` (in order) that never joins two keypoints of one image."""

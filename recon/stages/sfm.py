@@ -52,9 +52,7 @@ def point_errors(model: Model, result: SfmResult, data: SfmInput) -> dict[int, f
     ids = list(model.points)
     if not ids:
         return {}
-    rows, owner = result.tracks.gather(np.asarray(ids, np.int64))
-    active = np.concatenate([model.active[p] for p in ids])
-    rows, owner = rows[active], owner[active]
+    rows, owner = result.tracks.active_rows(ids, model.active)
     el = result.tracks.flat[rows]
     images = sorted(model.R)
     R, t = np.zeros((len(data.keypoints), 3, 3)), np.zeros((len(data.keypoints), 3))
@@ -62,9 +60,8 @@ def point_errors(model: Model, result: SfmResult, data: SfmInput) -> dict[int, f
     t[images] = np.stack([model.t[i] for i in images])
     X = np.stack([model.points[p] for p in ids])[owner]
     pix = project(np.einsum("nij,nj->ni", R[el[:, 0]], X) + t[el[:, 0]], model.unified[data.image_camera[el[:, 0]]])
-    offset = np.concatenate([[0], np.cumsum([len(k) for k in data.keypoints])])
-    obs = np.concatenate(data.keypoints)[offset[el[:, 0]] + el[:, 1]]
-    errors = np.bincount(owner, np.linalg.norm(pix - obs, axis=1), len(ids)) / np.bincount(owner, minlength=len(ids))
+    errors = (np.bincount(owner, np.linalg.norm(pix - data.pixels(el), axis=1), len(ids))
+              / np.bincount(owner, minlength=len(ids)))
     return dict(zip(ids, errors.tolist()))
 
 
