@@ -150,7 +150,8 @@ def scene_planes(points: dict[int, np.ndarray], max_planes: int = 4, min_share: 
             break
         inliers = np.abs(left @ best[0] - best[1]) < threshold
         centre = left[inliers].mean(0)
-        n = np.linalg.svd(left[inliers] - centre)[2][-1]  # least-squares normal of the inliers
+        spread = left[inliers] - centre
+        n = np.linalg.eigh(spread.T @ spread)[1][:, 0]  # least-squares normal: the scatter's smallest axis
         planes.append((n, float(n @ centre)))
         # the plane's noisier points go with it (three times the band), or they come back as a second
         # copy of it a few degrees off
