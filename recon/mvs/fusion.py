@@ -13,6 +13,8 @@ processed in order.
 
 from __future__ import annotations
 
+from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,28 +87,58 @@ def depth_normals(view: DepthView) -> np.ndarray:
     return n @ view.R  # camera → world: Rᵀ n, row-wise
 
 
-def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOptions, progress=None,
+class _ViewWindow:
+    """The views fusion works on: ``views[i]`` (which may read it from disk) taken on first use with its
+    normals and its mask of unavailable pixels; the ``capacity`` most recently used are held, the masks
+    of the others are kept packed to bits (1/8 byte a pixel), so memory does not grow with the views'
+    depth maps, images and normals. ``capacity`` must cover a reference and all its neighbours."""
+
+    def __init__(self, views: Sequence[DepthView], capacity: int):
+        self._views, self._capacity = views, capacity
+        self._held: OrderedDict[int, tuple[DepthView, np.ndarray, np.ndarray]] = OrderedDict()
+        self._packed: dict[int, tuple[np.ndarray, tuple[int, int]]] = {}
+
+    def __getitem__(self, i: int) -> tuple[DepthView, np.ndarray, np.ndarray]:
+        """(view, world normals H×W×3 float32, unavailable H×W bool: no depth, or consumed)."""
+        if i in self._held:
+            self._held.move_to_end(i)
+            return self._held[i]
+        view = self._views[i]
+        normals = view.normals if view.normals is not None else depth_normals(view).astype(np.float32)
+        if i in self._packed:
+            bits, shape = self._packed.pop(i)
+            used = np.unpackbits(bits, count=shape[0] * shape[1]).reshape(shape).astype(bool)
+        else:
+            used = ~np.isfinite(view.depth)
+        self._held[i] = (view, normals, used)
+        while len(self._held) > self._capacity:
+            j, (_, _, mask) = self._held.popitem(last=False)
+            self._packed[j] = (np.packbits(mask), mask.shape)
+        return self._held[i]
+
+
+def fuse(views: Sequence[DepthView], neighbours: list[list[int]], options: FusionOptions, progress=None,
          references: list[int] | None = None) -> PointCloud:
     """One cloud from the depth maps of ``references`` (default: all views), in order; ``neighbours[i]``
-    lists the views checked against view i."""
-    used = [~np.isfinite(v.depth) for v in views]  # True: unavailable (no depth, or consumed)
-    normals = [v.normals if v.normals is not None else depth_normals(v) for v in views]
+    lists the views checked against view i. ``views`` may read each view when indexed (a few are held
+    at a time)."""
+    window = _ViewWindow(views, 2 * (1 + max(map(len, neighbours), default=0)))
     out_points, out_colors, out_normals, out_support = [], [], [], []
     for r in range(len(views)) if references is None else references:
-        ref = views[r]
-        rows, cols = np.nonzero(~used[r])
+        ref, ref_normals, ref_used = window[r]
+        rows, cols = np.nonzero(~ref_used)
         if len(rows) == 0:
             continue
         X = backproject(ref, rows, cols)
         z_ref = ref.depth[rows, cols].astype(np.float64)
         sum_X = X.copy()
         sum_c = ref.colors[rows, cols].astype(np.float64)
-        sum_n = normals[r][rows, cols].astype(np.float64)
+        sum_n = ref_normals[rows, cols].astype(np.float64)
         count = np.zeros(len(rows), np.int32)
         framed = np.zeros(len(rows), np.int32)  # neighbours whose image the point falls in
         matches = []
         for s in neighbours[r]:
-            src = views[s]
+            src, src_normals, _ = window[s]
             u, v, z = project(src, X)
             h, w = src.depth.shape
             ci, ri = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
@@ -123,7 +155,7 @@ def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOpt
             idx = idx[good]
             sum_X[idx] += Xs[good]
             sum_c[idx] += src.colors[ri[idx], ci[idx]]
-            sum_n[idx] += normals[s][ri[idx], ci[idx]]
+            sum_n[idx] += src_normals[ri[idx], ci[idx]]
             count[idx] += 1
             matches.append((s, idx, ri[idx], ci[idx]))
         keep = count >= options.min_consistent
@@ -138,17 +170,17 @@ def fuse(views: list[DepthView], neighbours: list[list[int]], options: FusionOpt
         # no view had a depth normal there (a neighbour without depth): the point faces the reference camera
         towards = (-ref.R.T @ ref.t) - out_points[-1]
         nn = np.where(length > 1e-6, nn, towards)
-        out_normals.append(nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12))
+        out_normals.append((nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)).astype(np.float32))
         out_support.append(count[keep] + 1)
-        used[r][rows, cols] = True
+        ref_used[rows, cols] = True
         for s, idx, ri_s, ci_s in matches:
             sel = keep[idx]
-            used[s][ri_s[sel], ci_s[sel]] = True
+            window[s][2][ri_s[sel], ci_s[sel]] = True
         if progress:
             progress(1)
     if not out_points:
         return PointCloud(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3)),
                           {"views": np.zeros(0, np.uint16)})
-    cloud = PointCloud(np.vstack(out_points), np.vstack(out_colors), np.vstack(out_normals).astype(np.float32),
+    cloud = PointCloud(np.vstack(out_points), np.vstack(out_colors), np.vstack(out_normals),
                        {"views": np.concatenate(out_support).astype(np.uint16)})
     return voxel_down(cloud, options.voxel_size) if options.voxel_size else cloud

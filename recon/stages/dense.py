@@ -19,6 +19,7 @@ Workspace layout (COLMAP's dense layout where it has one):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -33,9 +34,10 @@ def clear(ws) -> None:
     ws.remove(ws.dense_dir)
 
 
-def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray, str]:
+def _depth_unit(job: dict) -> dict:
     """One reference view's depth map, in a worker: reads its images, runs SGBM or the plane sweep
-    (also for an sgbm view that has no source close enough); returns (depth, confidence, method)."""
+    (also for an sgbm view that has no source close enough), writes the confidence and then the depth
+    map (which marks the view done); returns the method and the share of pixels with a depth."""
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
     from recon.mvs.sgbm import SgbmOptions, sgbm_depth
 
@@ -48,12 +50,17 @@ def _depth_unit(job: dict) -> tuple[np.ndarray, np.ndarray, str]:
     sources = [(gray(s["image"]), np.array(s["K"]), np.array(s["R_rel"]), np.array(s["t_rel"]))
                for s in job["sources"]]
     ref, K, depth_range = gray(job["image"]), np.array(job["K"]), tuple(job["depth_range"])
+    result, method = None, "sgbm"
     if job["method"] == "sgbm":
         result = sgbm_depth(ref, K, sources, depth_range, SgbmOptions(**job["sgbm"]))
-        if result is not None:
-            return (*result, "sgbm")
-    slanted = [(np.array(p["normal"]), tuple(p["range"])) for p in job["slanted"]]
-    return (*plane_sweep(ref, K, sources, depth_range, PlaneSweepOptions(**job["planesweep"]), slanted), "planesweep")
+    if result is None:
+        slanted = [(np.array(p["normal"]), tuple(p["range"])) for p in job["slanted"]]
+        result = plane_sweep(ref, K, sources, depth_range, PlaneSweepOptions(**job["planesweep"]), slanted)
+        method = "planesweep"
+    depth, confidence = result
+    write_colmap_array(Path(job["confidence_path"]), confidence)
+    write_colmap_array(Path(job["depth_path"]), np.where(np.isfinite(depth), depth, 0))  # last: marks done
+    return {"method": method, "valid": float(np.isfinite(depth).mean())}
 
 
 def _model_views(ws, opts, log) -> list[tuple[int, list, dict]]:
@@ -117,21 +124,24 @@ def run(ctx) -> dict:
                        for n, r in slanted_planes(v, planes, points)]
             jobs.append({"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
                          "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
-                         "planesweep": sweep, "slanted": slanted, "sgbm": {"block_size": opts.block_size}})
+                         "planesweep": sweep, "slanted": slanted, "sgbm": {"block_size": opts.block_size},
+                         "depth_path": str(ws.depth_map_path(v.name)),
+                         "confidence_path": str(ws.confidence_path(v.name))})
     write_json(ws.views_path, records)
     bar = ctx.progress(len(jobs), "depth maps")
     computed_by = {}  # depth maps of this run per method (sgbm views without a close source: plane sweep)
-    for job, (depth, ncc, method) in ctx.executor.map_unordered(_depth_unit, jobs):
-        computed_by[method] = computed_by.get(method, 0) + 1
-        write_colmap_array(ws.confidence_path(job["name"]), ncc)
-        write_colmap_array(ws.depth_map_path(job["name"]), np.where(np.isfinite(depth), depth, 0))  # last: marks done
+    valid = {}  # share of each view's pixels with a depth
+    for job, result in ctx.executor.map_unordered(_depth_unit, jobs):
+        computed_by[result["method"]] = computed_by.get(result["method"], 0) + 1
+        valid[job["name"]] = result["valid"]
         bar.update(1)
-        done = sum(computed_by.values())
-        ctx.log.debug(f"[dense] {job['name']}: {method}, {float(np.isfinite(depth).mean()):.0%} of its pixels "
-                      f"with a depth ({done}/{len(jobs)})")
+        ctx.log.debug(f"[dense] {job['name']}: {result['method']}, {result['valid']:.0%} of its pixels "
+                      f"with a depth ({len(valid)}/{len(jobs)})")
     bar.close()
-    valid = [float((read_colmap_array(ws.depth_map_path(r["name"])) > 0).mean()) for r in records
-             if ws.depth_map_path(r["name"]).exists()]
+    for r in records:  # resumed views: read one at a time
+        if r["name"] not in valid and ws.depth_map_path(r["name"]).exists():
+            valid[r["name"]] = float((read_colmap_array(ws.depth_map_path(r["name"])) > 0).mean())
+    valid = list(valid.values())
     return {"views": len(records), "models": len(models), "parts": len({r["part"] for r in records}),
             "depth_maps": len(valid),
             "mean_valid_fraction": round(float(np.mean(valid)), 3) if valid else 0.0,
@@ -139,30 +149,45 @@ def run(ctx) -> dict:
             "image_size": [records[0]["width"], records[0]["height"]] if records else None}
 
 
-def load_depth_views(ws, references: list[str] | None = None):
-    """The views with depth maps — all, or ``references`` and their sources: (names, DepthView list,
-    neighbour index lists)."""
-    from recon.mvs.fusion import DepthView
+class DepthViews(Sequence):
+    """The views with depth maps, read from the workspace each time one is indexed (fusion and meshing
+    hold a few at a time, not the whole set)."""
 
+    def __init__(self, ws, record: list[dict]):
+        self._ws, self._record = ws, record
+
+    def __len__(self) -> int:
+        return len(self._record)
+
+    def __getitem__(self, i):
+        from recon.mvs.fusion import DepthView
+
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        v, ws = self._record[i], self._ws
+        depth = read_colmap_array(ws.depth_map_path(v["name"]))
+        depth = np.where(depth > 0, depth, np.inf).astype(np.float32)
+        image = ws.dense_images_dir / f"{Path(v['name']).stem}.png"
+        bgr = cv2.imread(str(image), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ReconError(f"{image}: cannot be read")
+        has_confidence = ws.confidence_path(v["name"]).exists()
+        confidence = read_colmap_array(ws.confidence_path(v["name"])) if has_confidence else None
+        return DepthView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), depth, bgr[..., ::-1].copy(),
+                         confidence=confidence)
+
+
+def load_depth_views(ws, references: list[str] | None = None) -> tuple[list[str], DepthViews, list[list[int]]]:
+    """The views with depth maps — all, or ``references`` and their sources: (names, the views, read on
+    demand, neighbour index lists)."""
     record = read_json(ws.views_path)
     if record is None:
         raise ReconError(f"{ws.views_path}: missing; run the dense stage first")
     if references is not None:
         wanted = set(references) | {s for v in record if v["name"] in set(references) for s in v["sources"]}
         record = [v for v in record if v["name"] in wanted]
-    names, views = [], []
-    for v in record:
-        path = ws.depth_map_path(v["name"])
-        if not path.exists():
-            continue
-        depth = read_colmap_array(path)
-        depth = np.where(depth > 0, depth, np.inf).astype(np.float32)
-        bgr = cv2.imread(str(ws.dense_images_dir / f"{Path(v['name']).stem}.png"), cv2.IMREAD_COLOR)
-        has_confidence = ws.confidence_path(v["name"]).exists()
-        confidence = read_colmap_array(ws.confidence_path(v["name"])) if has_confidence else None
-        views.append(DepthView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), depth, bgr[..., ::-1].copy(),
-                               confidence=confidence))
-        names.append(v["name"])
+    record = [v for v in record if ws.depth_map_path(v["name"]).exists()]
+    names = [v["name"] for v in record]
     index = {n: i for i, n in enumerate(names)}
-    neighbours = [[index[s] for s in v["sources"] if s in index] for v in record if v["name"] in index]
-    return names, views, neighbours
+    neighbours = [[index[s] for s in v["sources"] if s in index] for v in record]
+    return names, DepthViews(ws, record), neighbours

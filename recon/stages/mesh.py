@@ -53,7 +53,8 @@ def _mesh(ws, opts) -> dict:
         from recon.stages.dense import load_depth_views
 
         _, views, _ = load_depth_views(ws)
-        finite = np.concatenate([v.depth[np.isfinite(v.depth)] for v in views])
+        # the far limit from up to 200 000 depths a view (the views are read one at a time)
+        finite = np.concatenate([d[:: max(1, len(d) // 200_000)] for d in (v.depth[np.isfinite(v.depth)] for v in views)])
         cloud = read_point_cloud(ws.fused_path)
         extent = float(np.linalg.norm(np.percentile(cloud.points, 99, 0) - np.percentile(cloud.points, 1, 0)))
         vertices, faces, colors = tsdf_mesh(views, opts.tsdf_voxel or extent / 256, float(np.percentile(finite, 99.5)))

@@ -42,12 +42,13 @@ def cost_volume(left: np.ndarray, right: np.ndarray, num_disparities: int) -> np
     return cost
 
 
-def _aggregate_path(cost: np.ndarray, gray: np.ndarray, dy: int, dx: int, p1: int, p2: int) -> np.ndarray:
-    """Path costs L_r along direction (dy, dx), scanning columns (dx ≠ 0) or rows (dx = 0)."""
+def _add_path(cost: np.ndarray, gray: np.ndarray, dy: int, dx: int, p1: int, p2: int, total: np.ndarray) -> None:
+    """Add the path costs L_r along direction (dy, dx) to ``total``, scanning columns (dx ≠ 0) or rows
+    (dx = 0); one column of L_r is held at a time."""
     h, w, n = cost.shape
-    out = np.empty((h, w, n), np.uint16)
-    if dx == 0:  # vertical paths: scan rows, transpose the problem
-        return _aggregate_path(cost.transpose(1, 0, 2), gray.T, 0, dy, p1, p2).transpose(1, 0, 2)
+    if dx == 0:  # vertical paths: scan rows, transpose the problem (views: the sums land in ``total``)
+        _add_path(cost.transpose(1, 0, 2), gray.T, 0, dy, p1, p2, total.transpose(1, 0, 2))
+        return
     xs = range(w) if dx > 0 else range(w - 1, -1, -1)
     prev = None
     g = gray.astype(np.int32)
@@ -80,19 +81,22 @@ def _aggregate_path(cost: np.ndarray, gray: np.ndarray, dy: int, dx: int, p1: in
             step -= best
             step += c
             cur = step
-        out[:, x, :] = cur
+        total[:, x, :] += cur
         prev = cur
-    return out
 
 
 PATHS = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, 1), (1, -1), (-1, -1))
 
 
 def aggregate(cost: np.ndarray, gray: np.ndarray, p1: int = 7, p2: int = 100, paths=PATHS) -> np.ndarray:
-    """Sum of the path costs over ``paths`` (uint32, H×W×D)."""
-    total = np.zeros(cost.shape, np.uint32)
+    """Sum of the path costs over ``paths`` (H×W×D): uint16 where it cannot overflow (each path cost is at
+    most the largest cost plus P2), else uint32; the paths add into it, so the volume and the sum are all
+    that is held (3 bytes a voxel for a uint8 cost)."""
+    largest = int(np.iinfo(cost.dtype).max) if np.issubdtype(cost.dtype, np.integer) else int(cost.max())
+    dtype = np.uint16 if len(paths) * (largest + max(p1, p2) + 1) < np.iinfo(np.uint16).max else np.uint32
+    total = np.zeros(cost.shape, dtype)
     for dy, dx in paths:
-        total += _aggregate_path(cost, gray, dy, dx, p1, p2)
+        _add_path(cost, gray, dy, dx, p1, p2, total)
     return total
 
 
@@ -136,7 +140,7 @@ def _best_away_from(volume: np.ndarray, d: np.ndarray) -> np.ndarray:
 def right_disparity(volume: np.ndarray) -> np.ndarray:
     """Right-view disparities from the left volume: for right pixel x, argmin_d S(x + d, d)."""
     h, w, n = volume.shape
-    shifted = np.full((h, w, n), np.iinfo(np.uint32).max, np.uint32)
+    shifted = np.full((h, w, n), np.iinfo(volume.dtype).max, volume.dtype)
     for d in range(n):
         shifted[:, : w - d, d] = volume[:, d:, d]
     return shifted.argmin(axis=2).astype(np.float32)
