@@ -21,6 +21,7 @@ import argparse
 import json
 import logging
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -127,21 +128,40 @@ def real(name: str, root: Path, tmp: Path, overrides=()) -> None:
               f"{100 * within.mean():.1f} % of its vertices inside the box (+5 %)", flush=True)
 
 
-def synthetic(name: str, tmp: Path, overrides=()) -> None:
+def synthetic(name: str, tmp: Path, args) -> None:
+    """Per method: dense → mesh on the scene with our SfM poses and/or the true ones, timed, with the
+    peak memory of the driver and the workers per stage, and scored against the truth."""
     from recon.synthetic.scenes import write_scene
 
-    scene = write_scene(name, tmp / f"synthetic_{name}")
-    t0 = time.perf_counter()
-    ws, stages = run_stages(scene / "images", tmp / f"ws_{name}", "export", overrides)
-    wall = time.perf_counter() - t0
-    score(name, "our SfM poses", ws, scene, tmp)
-    print(f"  whole pipeline {wall:.1f} s; dense {stages['dense']['wall_s']:.1f} s; fused "
-          f"{stages['fusion']['counts']['points']} points")
-    ws_true = true_pose_model(scene, tmp / f"ws_{name}_true")
-    t0 = time.perf_counter()
-    counts = dense_fusion_mesh(ws_true, overrides)
-    print(f"  true poses: dense → mesh {time.perf_counter() - t0:.1f} s; fused {counts['points']} points")
-    score(name, "true poses", ws_true, scene, tmp)
+    if args.scene_dir:
+        scene = Path(args.scene_dir)
+    else:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+        scene = write_scene(name, tmp / f"synthetic_{name}", width, height, views=args.views)
+    info = json.loads((scene / "scene.json").read_text())
+    print(f"synthetic {info['name']}: {len(info['views'])} views of {info['width']}×{info['height']}", flush=True)
+    tolerances = ([float(t) for t in args.tolerances.split(",")] if args.tolerances
+                  else [0.002 * info["extent_m"], 0.005 * info["extent_m"]])
+    sides = []
+    if "ours" in args.poses:
+        ws, _ = run_stages(scene / "images", tmp / f"ws_{name}", "sfm")
+        sides.append(("our SfM poses", ws))
+    if "true" in args.poses:
+        sides.append(("true poses", true_pose_model(scene, tmp / f"ws_{name}_true")))
+    for label, ws in sides:
+        for method in args.methods.split(","):
+            overrides = [*args.set, f"dense.method={method}"]
+            # in a fresh process: a driver's memory is not returned to the system between runs
+            sets = [a for o in overrides for a in ("--set", o)]
+            out = subprocess.run([sys.executable, __file__, "--stages-of", str(ws.root), *sets],
+                                 capture_output=True, text=True, check=True)
+            stages = json.loads(out.stdout.strip().splitlines()[-1])
+            d, f, m = stages["dense"], stages["fusion"], stages["mesh"]
+            print(f"synthetic {name} ({label}) {method}: dense {d['wall_s']:.1f} s (driver {d['peak_mb']:.0f} MiB, "
+                  f"workers {d['workers_peak_mb']:.0f} MiB), fusion {f['wall_s']:.1f} s (driver {f['peak_mb']:.0f}, "
+                  f"workers {f['workers_peak_mb']:.0f} MiB), mesh {m['wall_s']:.1f} s ({m['peak_mb']:.0f} MiB); "
+                  f"{f['counts']['points']} fused points", flush=True)
+            score(f"{name}_{method}", f"{label}, {method}", ws, scene, tmp, tolerances)
 
 
 def true_pose_model(scene: Path, ws_dir: Path):
@@ -166,24 +186,33 @@ def true_pose_model(scene: Path, ws_dir: Path):
                                          pycolmap.Rigid3d(pycolmap.Rotation3d(view.R), view.t))
     out = ws.root / "sparse" / "0"
     out.mkdir(parents=True)
+    pycolmap.logging.minloglevel = 2
     pycolmap.triangulate_points(rec, ws.database_path, scene / "images", out)
     return ws
 
 
 def dense_fusion_mesh(ws, overrides=()) -> dict:
-    """The dense, fusion and mesh stages on a workspace's sparse/0, outside the orchestrator."""
+    """The dense, fusion and mesh stages on a workspace's sparse/0, outside the orchestrator: per stage
+    its counts, wall time and the peak memory of this process (the driver) and of the workers (MiB)."""
     from recon.config import load_options
+    from recon.executor import peak_rss_mb, reset_peak_rss
     from recon.pipeline import Context
     from recon.stages import dense, fusion, mesh
 
     ctx = Context(ws, load_options("default", list(overrides)), logging.getLogger("bench"), quiet=True)
+    out = {}
     try:
-        dense.run(ctx)
-        counts = fusion.run(ctx)
-        mesh.run(ctx)
+        for stage in (dense, fusion, mesh):
+            stage.clear(ws)
+            reset_peak_rss()
+            ctx.executor.worker_peak_mb = 0.0
+            t0 = time.perf_counter()
+            counts = stage.run(ctx)
+            out[stage.__name__.rsplit(".", 1)[1]] = {"counts": counts, "wall_s": time.perf_counter() - t0,
+                                                     "peak_mb": peak_rss_mb(), "workers_peak_mb": ctx.executor.worker_peak_mb}
     finally:
         ctx.executor.close()
-    return counts
+    return out
 
 
 def depth_shares(ws, scene: Path) -> dict[str, float]:
@@ -225,14 +254,14 @@ def depth_shares(ws, scene: Path) -> dict[str, float]:
     return shares
 
 
-def score(name: str, label: str, ws, scene: Path, tmp: Path) -> None:
-    """F1 of the fused cloud and of the mesh (sampled) against the scene's truth at 0.5 % of its extent."""
+def score(name: str, label: str, ws, scene: Path, tmp: Path, tolerances: list[float]) -> None:
+    """F1, accuracy and completeness of the fused cloud and of the mesh (sampled) against the scene's
+    truth at ``tolerances`` (m), and the depth maps' share of good pixels."""
     import trimesh
 
     from recon.cli import main as cli
     from recon.io.ply import PointCloud, write_ply
 
-    extent = json.loads((scene / "scene.json").read_text())["extent_m"]
     mesh = trimesh.load(ws.root / "mesh" / "mesh.ply", force="mesh")
     samples, _ = trimesh.sample.sample_surface(mesh, 500_000, seed=0)
     write_ply(tmp / f"{name}_mesh.ply", PointCloud(np.asarray(samples)))
@@ -243,31 +272,43 @@ def score(name: str, label: str, ws, scene: Path, tmp: Path) -> None:
             try:
                 cli(["eval", "cloud", str(path), "--gt", str(scene / "gt" / "points.ply"), "--align", "icp",
                      "--cameras", str(ws.root), "--gt-cameras", str(scene / "gt" / "sparse"),
-                     "--tolerances", f"{0.005 * extent}", "--json"])
+                     "--tolerances", ",".join(f"{t:.5g}" for t in tolerances), "--json"])
             finally:
                 sys.stdout = stdout
         r = json.loads(out.read_text())
-        print(f"synthetic {name} ({label}) {kind}: F1 {r['f1'][0]:.3f} (accuracy {r['accuracy'][0]:.3f}, "
-              f"completeness {r['completeness'][0]:.3f}) at {0.005 * extent:.4f} m", flush=True)
+        print(f"  {label} {kind}: " + "; ".join(
+            f"@{t:.3g} m F1 {r['f1'][k]:.3f} (accuracy {r['accuracy'][k]:.3f}, completeness {r['completeness'][k]:.3f})"
+            for k, t in enumerate(tolerances)), flush=True)
     shares = np.array(list(depth_shares(ws, scene).values()))
-    print(f"synthetic {name} ({label}) depth maps: textured pixels within 1 % of the true depth per view: "
-          f"min {shares.min():.3f}, median {np.median(shares):.3f}, {int((shares >= 0.8).sum())} of {len(shares)} "
-          f"views ≥ 0.8", flush=True)
+    print(f"  {label} depth maps: textured pixels within 1 % of the true depth per view: min {shares.min():.3f}, "
+          f"median {np.median(shares):.3f}, {int((shares >= 0.8).sum())} of {len(shares)} views ≥ 0.8", flush=True)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", default="fountain_p11_small,temple_sparse_ring")
-    parser.add_argument("--synthetic", default="object,building")
+    parser.add_argument("--synthetic", default="object,building", help="synthetic scenes (recon synth --scene)")
+    parser.add_argument("--size", default="640x480", metavar="WxH", help="their image size (default %(default)s)")
+    parser.add_argument("--views", type=int, help="their number of views (default: the scene's)")
+    parser.add_argument("--scene-dir", help="a scene written by recon synth, instead of rendering --synthetic")
+    parser.add_argument("--poses", default="ours,true", help="which cameras densify: ours (our SfM), true")
+    parser.add_argument("--methods", default="planesweep", help="dense methods to compare, e.g. planesweep,patchmatch")
+    parser.add_argument("--tolerances", help="metres, comma-separated (default: 0.2 %% and 0.5 %% of the extent)")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="preset overrides for the dense side, e.g. dense.method=sgbm")
+    parser.add_argument("--stages-of", help=argparse.SUPPRESS)  # the dense, fusion and mesh stages of a workspace
     args = parser.parse_args()
+    if args.stages_of:
+        from recon.workspace import Workspace
+
+        print(json.dumps(dense_fusion_mesh(Workspace(Path(args.stages_of)), args.set)))
+        return 0
     if args.set:
         print("overrides:", " ".join(args.set))
     root = shared_datasets_dir()
     with tempfile.TemporaryDirectory() as tmp:
-        for name in filter(None, args.synthetic.split(",")):
-            synthetic(name, Path(tmp), args.set)
+        for name in [Path(args.scene_dir).name] if args.scene_dir else filter(None, args.synthetic.split(",")):
+            synthetic(name, Path(tmp), args)
         for name in filter(None, args.datasets.split(",")):
             if root is None:
                 print("shared datasets not found: set RECON_DATA")

@@ -161,16 +161,21 @@ class SfmOptions:
 
 @dataclass
 class DenseOptions:
-    """Depth maps: multi-view plane sweep (recon.mvs.planesweep) or rectified-pair SGBM (recon.mvs.sgbm)."""
+    """Depth maps: multi-view plane sweep (recon.mvs.planesweep), PatchMatch (recon.mvs.patchmatch) or
+    rectified-pair SGBM (recon.mvs.sgbm)."""
 
-    method: str = option("planesweep", "depth map method", choices=("planesweep", "sgbm"))
+    method: str = option("planesweep", "depth map method", choices=("planesweep", "patchmatch", "sgbm"))
     max_image_size: int = option(1600, "undistorted images: longest side (px)", above=0)
     num_sources: int = option(4, "source views per reference (sgbm: one rectified pair each)", min=1)
     window: int = option(7, "planesweep: NCC window (px, odd)", min=3)
     pixels_per_depth: float = option(1.0, "planesweep: depth planes spaced by this disparity (px)", above=0)
     max_depths: int = option(192, "most depth planes", min=2)
-    min_ncc: float = option(0.4, "planesweep: smallest NCC of a kept depth", min=-1, max=1)
+    min_ncc: float = option(0.4, "planesweep, patchmatch: smallest NCC of a kept depth", min=-1, max=1)
     slanted_planes: bool = option(True, "planesweep: also sweep planes parallel to a view's dominant slanted plane")
+    patch_window: int = option(9, "patchmatch: NCC patch (px, odd), sampled every other pixel", min=3)
+    patch_iterations: int = option(2, "patchmatch: red-black iterations at full resolution", min=1)
+    patch_levels: int = option(2, "patchmatch: resolution levels, coarse to fine (1: full resolution only)",
+                               min=1, max=4)
     block_size: int = option(5, "sgbm: matching window (px, odd)", min=1)
     all_models: bool = option(True, "densify every SfM model of 3+ images, not only sparse/0")
 
@@ -360,6 +365,8 @@ def validate(options: RunOptions) -> RunOptions:
     dense = options.dense
     if dense.window % 2 == 0:
         raise OptionError(f"option dense.window: {dense.window} must be odd")
+    if dense.patch_window % 2 == 0:
+        raise OptionError(f"option dense.patch_window: {dense.patch_window} must be odd")
     if dense.block_size % 2 == 0:
         raise OptionError(f"option dense.block_size: {dense.block_size} must be odd")
     if options.sfm.final_ba_function_tolerance > options.sfm.ba_function_tolerance:

@@ -114,6 +114,9 @@ class Workspace:
     def depth_map_path(self, name: str) -> Path:
         return self.dense_dir / "stereo" / "depth_maps" / f"{name}.photometric.bin"
 
+    def normal_map_path(self, name: str) -> Path:
+        return self.dense_dir / "stereo" / "normal_maps" / f"{name}.photometric.bin"
+
     def confidence_path(self, name: str) -> Path:
         return self.dense_dir / "stereo" / "confidence" / f"{name}.ncc.bin"
 

@@ -111,21 +111,22 @@ def copy_workspace(reference: Path, target: Path) -> Path:
 def test_every_bad_option_exits_2_before_the_workspace_is_created(images, tmp_path):
     ws = tmp_path / "ws"
     cases = [
-        ["--set", "dense.method=patchmatch"], ["--set", "mesh.method=marching"], ["--set", "geometry.method=x"],
+        ["--set", "dense.method=semiglobal"], ["--set", "mesh.method=marching"], ["--set", "geometry.method=x"],
         ["--set", "features.max_num_features=-5"], ["--set", "features.max_image_size=0"],
         ["--set", "matches.ratio=1.5"], ["--set", "features.max_num_features=many"], ["--set", "features.nope=1"],
         ["--set", "nosection.key=1"], ["--set", "dense.window=8"], ["--set", "pairs.method=pairs-file"],
         ["--camera-model", "FISHEYE9"], ["--camera-params", "800,320"], ["--camera-params=-800,320,240,0"],
         ["--workers", "0"], ["--preset", "nonexistent"], ["--scheduler", "tcp://localhost:1"],
-        ["--set", "texture.atlas_size=512"],
+        ["--set", "texture.atlas_size=512"], ["--set", "dense.patch_window=10"],
     ]
     for extra in cases:
         result = recon("run", images, "-o", ws, *extra)
         assert result.returncode == 2, (extra, result.stderr)
         assert result.stderr.strip().count("\n") == 0 and result.stderr.startswith("recon: error: "), result.stderr
         assert not ws.exists(), extra
-    result = recon("run", images, "-o", ws, "--set", "dense.method=patchmatch")
-    assert result.stderr.strip() == "recon: error: option dense.method: 'patchmatch' is not one of planesweep, sgbm"
+    result = recon("run", images, "-o", ws, "--set", "dense.method=semiglobal")
+    assert result.stderr.strip() == ("recon: error: option dense.method: 'semiglobal' is not one of planesweep, "
+                                     "patchmatch, sgbm")
 
 
 def test_a_second_writer_is_refused_and_a_dead_ones_lock_does_not_block(images, reference, tmp_path):

@@ -33,20 +33,24 @@ def fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-def write_bytes(path: Path, data: bytes, check: Callable[[Path], None] | None = None) -> None:
-    """Write ``data`` to ``path`` atomically; ``check(temporary_path)`` may parse the written file and
-    raise ``OSError`` or ``ReconError`` to refuse it."""
+def write_bytes(path: Path, data, check: Callable[[Path], None] | None = None) -> None:
+    """Write ``data`` (bytes, or a list of buffers written one after the other: no joined copy) to
+    ``path`` atomically; ``check(temporary_path)`` may parse the written file and raise ``OSError`` or
+    ``ReconError`` to refuse it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    chunks = data if isinstance(data, list) else [data]
+    expected = sum(memoryview(c).nbytes for c in chunks)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
+            for chunk in chunks:
+                handle.write(chunk)
             handle.flush()
             os.fsync(handle.fileno())
             size = os.fstat(handle.fileno()).st_size
-        if size != len(data):
-            raise OSError(f"short write: {size} of {len(data)} bytes written to {path}")
+        if size != expected:
+            raise OSError(f"short write: {size} of {expected} bytes written to {path}")
         if check is not None:
             check(Path(tmp))
         os.replace(tmp, path)

@@ -93,7 +93,7 @@ def write_colmap_array(path: Path, array: np.ndarray) -> None:
     a = np.asarray(array, np.float32)
     planes = a[None] if a.ndim == 2 else np.moveaxis(a, 2, 0)
     c, h, w = planes.shape
-    write_bytes(Path(path), f"{w}&{h}&{c}&".encode() + np.ascontiguousarray(planes).astype("<f4").tobytes())
+    write_bytes(Path(path), [f"{w}&{h}&{c}&".encode(), np.ascontiguousarray(planes, "<f4")])
 
 
 def read_colmap_array(path: Path) -> np.ndarray:

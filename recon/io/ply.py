@@ -53,7 +53,7 @@ def write_ply(path: Path, cloud: PointCloud) -> None:
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property {ply_type[t]} {name}" for name, t in fields]
     header += ["end_header", ""]
-    write_bytes(Path(path), "\n".join(header).encode() + rows.tobytes(),
+    write_bytes(Path(path), ["\n".join(header).encode(), rows],
                 check=lambda tmp: _check_ply(tmp, {"vertex": n}, n * rows.dtype.itemsize))
 
 

@@ -8,8 +8,9 @@ and merged by ICP (``recon.registration``).
 Workspace layout (COLMAP's dense layout where it has one):
     dense/images/NAME.png                          undistorted PINHOLE images at the dense size
     dense/stereo/depth_maps/IMAGE.photometric.bin  depth (COLMAP's name and array format, 0 = none)
-    dense/stereo/confidence/IMAGE.ncc.bin          confidence: NCC of the chosen depth (planesweep), or the
-                                                   fraction of pairs agreeing with the median (sgbm)
+    dense/stereo/normal_maps/IMAGE.photometric.bin unit normals in the camera frame (patchmatch; 0 = none)
+    dense/stereo/confidence/IMAGE.ncc.bin          confidence: NCC of the chosen depth (planesweep, patchmatch),
+                                                   or the fraction of pairs agreeing with the median (sgbm)
     dense/views.json                               cameras, sources and depth ranges per view
     dense/fused.ply                                fused cloud (colours, normals, supporting views), in the
                                                    frame of sparse/0, with every SfM model that overlaps it
@@ -35,9 +36,11 @@ def clear(ws) -> None:
 
 
 def _depth_unit(job: dict) -> dict:
-    """One reference view's depth map, in a worker: reads its images, runs SGBM or the plane sweep
-    (also for an sgbm view that has no source close enough), writes the confidence and then the depth
-    map (which marks the view done); returns the method and the share of pixels with a depth."""
+    """One reference view's depth map, in a worker: reads its images, runs PatchMatch, SGBM or the plane
+    sweep (also for an sgbm view that has no source close enough), writes the normals (PatchMatch), the
+    confidence and then the depth map (which marks the view done); returns the method and the share of
+    pixels with a depth."""
+    from recon.mvs.patchmatch import PatchMatchOptions, patchmatch
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
     from recon.mvs.sgbm import SgbmOptions, sgbm_depth
 
@@ -50,8 +53,13 @@ def _depth_unit(job: dict) -> dict:
     sources = [(gray(s["image"]), np.array(s["K"]), np.array(s["R_rel"]), np.array(s["t_rel"]))
                for s in job["sources"]]
     ref, K, depth_range = gray(job["image"]), np.array(job["K"]), tuple(job["depth_range"])
-    result, method = None, "sgbm"
-    if job["method"] == "sgbm":
+    result, method = None, job["method"]
+    if method == "patchmatch":
+        depth, confidence, normals = patchmatch(ref, K, sources, depth_range, PatchMatchOptions(**job["patchmatch"]),
+                                                np.array(job["seeds"]).reshape(-1, 3))
+        write_colmap_array(Path(job["normal_path"]), normals)
+        result = depth, confidence
+    elif method == "sgbm":
         result = sgbm_depth(ref, K, sources, depth_range, SgbmOptions(**job["sgbm"]))
     if result is None:
         slanted = [(np.array(p["normal"]), tuple(p["range"])) for p in job["slanted"]]
@@ -61,6 +69,16 @@ def _depth_unit(job: dict) -> dict:
     write_colmap_array(Path(job["confidence_path"]), confidence)
     write_colmap_array(Path(job["depth_path"]), np.where(np.isfinite(depth), depth, 0))  # last: marks done
     return {"method": method, "valid": float(np.isfinite(depth).mean())}
+
+
+def _seeds(view, points: dict) -> list[float]:
+    """The view's sparse points as PatchMatch seeds: x, y (COLMAP pixels), depth, flattened."""
+    if len(view.point_ids) == 0:
+        return []
+    X = np.stack([points[i] for i in view.point_ids]) @ view.R.T + view.t
+    X = X[X[:, 2] > 0]
+    uv = X @ view.K.T
+    return np.column_stack([uv[:, :2] / uv[:, 2:], X[:, 2]]).ravel().tolist()
 
 
 def _model_views(ws, opts, log) -> list[tuple[int, list, dict]]:
@@ -99,6 +117,8 @@ def run(ctx) -> dict:
     cluster = _part_of(ws)
     sweep = {"window": opts.window, "pixels_per_depth": opts.pixels_per_depth, "max_depths": opts.max_depths,
              "min_ncc": opts.min_ncc}
+    patch = {"window": opts.patch_window, "iterations": opts.patch_iterations, "levels": opts.patch_levels,
+             "min_ncc": opts.min_ncc}
     records, jobs = [], []
     for m, views, points in models:
         select_sources(views, points, opts.num_sources)
@@ -125,6 +145,8 @@ def run(ctx) -> dict:
             jobs.append({"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
                          "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
                          "planesweep": sweep, "slanted": slanted, "sgbm": {"block_size": opts.block_size},
+                         "patchmatch": patch, "seeds": _seeds(v, points) if opts.method == "patchmatch" else [],
+                         "normal_path": str(ws.normal_map_path(v.name)),
                          "depth_path": str(ws.depth_map_path(v.name)),
                          "confidence_path": str(ws.confidence_path(v.name))})
     write_json(ws.views_path, records)
@@ -173,7 +195,11 @@ class DepthViews(Sequence):
             raise ReconError(f"{image}: cannot be read")
         has_confidence = ws.confidence_path(v["name"]).exists()
         confidence = read_colmap_array(ws.confidence_path(v["name"])) if has_confidence else None
-        return DepthView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), depth, bgr[..., ::-1].copy(),
+        R = np.array(v["R"])
+        normals = None
+        if ws.normal_map_path(v["name"]).exists():  # PatchMatch's, camera frame → world (Rᵀ n, row-wise)
+            normals = (read_colmap_array(ws.normal_map_path(v["name"])) @ R).astype(np.float32)
+        return DepthView(np.array(v["K"]), R, np.array(v["t"]), depth, bgr[..., ::-1].copy(), normals=normals,
                          confidence=confidence)
 
 

@@ -90,7 +90,8 @@ def _merge_parts(clouds: dict[str, object], opts, log) -> tuple[dict[int, object
     models = {}
     for m, names in by_model.items():
         transforms, edges = refine_alignment([clouds[p].points for p in names])
-        models[m] = concatenate([transformed(clouds[p], T) for p, T in zip(names, transforms)])
+        models[m] = clouds[names[0]] if len(names) == 1 else concatenate(
+            [transformed(clouds[p], T) for p, T in zip(names, transforms)])
         for p, T in zip(names, transforms):
             report["parts"][p] = {"T": np.asarray(T).tolist(), "points": len(clouds[p])}
         if len(names) > 1:

@@ -7,7 +7,9 @@ shading from a fixed light, so a surface point has the same colour in every view
 along an arc of 14 views) and ``texture`` (what breaks matching and stereo: a textureless block
 beside a wall of one repeated brick pattern, on textured ground; a ring of 24 views) and ``rings``
 (the object's mesh seen from three rings at 12°, 30° and 52° elevation, a third of the views on
-each: a capture whose rings look alike only within themselves). Rendering casts one ray per sub-pixel
+each: a capture whose rings look alike only within themselves) and ``street`` (façades of varied set-back
+and height on both sides of a street, a curved tower among them, seen by 20 views walking down it and
+looking 30° to the left and right in turn: grazing façades and far ground). Rendering casts one ray per sub-pixel
 (Open3D's CPU ray caster), 2×2 super-sampled for the colour; the depth is the exact z-depth of the ray
 through each pixel centre.
 
@@ -32,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-SCENES = ("object", "building", "texture", "rings")
-DEFAULT_VIEWS = {"object": 24, "building": 14, "texture": 24, "rings": 150}
+SCENES = ("object", "building", "texture", "rings", "street")
+DEFAULT_VIEWS = {"object": 24, "building": 14, "texture": 24, "rings": 150, "street": 20}
 RING_ELEVATIONS_DEG = (12.0, 30.0, 52.0)
 DEFAULT_SEED = 7
 LIGHT = np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])
@@ -107,6 +109,16 @@ def build_mesh(name: str):
                  _box((1.2, 0.6, 0.8), (1.0, 1.3, 0.4)),      # porch
                  _box((5.2, 2.2, 0.2), (0, 0, 3.1)),          # roof slab
                  _box((0.8, 0.8, 0.9), (1.6, -0.2, 3.65))]    # chimney block
+    elif name == "street":
+        parts = [_box((40.0, 16.0, 0.05), (0, 0, -0.025))]
+        for side in (1, -1):
+            x = -18.0
+            for k, (width, setback, height) in enumerate(STREET_BLOCKS[::side]):
+                parts.append(_box((width, 4.0, height), (x + width / 2, side * (5.0 + setback + 2.0), height / 2)))
+                x += width
+        tower = o3d.geometry.TriangleMesh.create_cylinder(1.4, 10.0, resolution=48)  # a curved façade
+        tower.translate((3.0, 5.4, 5.0))
+        parts += [tower, _box((1.2, 1.2, 0.9), (-4.0, -3.6, 0.45)), _box((2.4, 0.8, 1.1), (6.0, 3.9, 0.55))]
     else:
         raise ValueError(f"unknown synthetic scene {name!r}; choose from {', '.join(SCENES)}")
     mesh = o3d.geometry.TriangleMesh()
@@ -115,6 +127,10 @@ def build_mesh(name: str):
     mesh.remove_duplicated_vertices()
     return mesh
 
+
+# the street's blocks along each side, from x = −18 m: (width, set back from y = ±5 m, height), metres
+STREET_BLOCKS = ((4.0, 0.0, 6.0), (5.0, 0.8, 8.5), (3.5, 0.3, 5.0), (6.0, 1.2, 9.0), (4.5, 0.0, 7.0),
+                 (5.0, 0.6, 6.0), (4.0, 0.2, 8.0), (4.0, 1.0, 5.5))
 
 # the texture scene's parts: (size, centre), metres
 TEXTURELESS_BLOCK = ((0.9, 0.7, 0.6), (-0.45, 0.3, 0.3))
@@ -142,6 +158,11 @@ def cameras(name: str, width: int = 640, height: int = 480, views: int | None = 
             e = np.deg2rad(RING_ELEVATIONS_DEG[ring])
             c = (2.8 * np.cos(e) * np.cos(a), 2.8 * np.cos(e) * np.sin(a), 0.4 + 2.8 * np.sin(e))
             R, t = look_at(c, (0, 0, 0.4))
+        elif name == "street":  # walking down the street, looking 30° to the left and right in turn
+            x = -8.0 + 16.0 * i / max(n - 1, 1)
+            yaw = np.deg2rad(30.0 if i % 2 == 0 else -30.0)
+            c = np.array([x, 0.4 if i % 2 == 0 else -0.4, 1.7])
+            R, t = look_at(c, c + (np.cos(yaw), np.sin(yaw), -0.12))
         else:  # building: an arc of 120°
             a = np.deg2rad(-150 + 120 * i / max(n - 1, 1))
             c = (9.0 * np.cos(a), 9.0 * np.sin(a), 1.7)

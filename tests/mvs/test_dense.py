@@ -48,11 +48,13 @@ def test_ply_obj_glb_round_trip(tmp_path):
     assert np.allclose(back.points, cloud.points, atol=1e-6) and (back.colors == 7).all()
 
 
-@pytest.mark.parametrize("method, good_fraction", [("planesweep", 0.8), ("sgbm", 0.6)])
+@pytest.mark.parametrize("method, good_fraction", [("planesweep", 0.8), ("patchmatch", 0.85), ("sgbm", 0.6)])
 def test_depth_maps_with_true_cameras(synthetic_scene, method, good_fraction):
     """Per view, the share of textured pixels with ground truth that are within 1 % of the true depth
-    (measured: plane sweep 0.94–0.96; SGBM 0.69–0.71, its pairs 30° apart exceed its disparity range
-    here), and of the pixels with a depth, at least 90 % are within 1 % (measured: 94–97 %)."""
+    (measured: plane sweep 0.94–0.96; PatchMatch 0.97–0.98; SGBM 0.69–0.71, its pairs 30° apart exceed
+    its disparity range here), and of the pixels with a depth, at least 90 % are within 1 % (measured:
+    94–97 %). PatchMatch's normals are unit vectors facing the camera where it has a depth."""
+    from recon.mvs.patchmatch import PatchMatchOptions, patchmatch
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
     from recon.mvs.sgbm import SgbmOptions, sgbm_depth
     from recon.synthetic.scenes import load_views
@@ -72,6 +74,14 @@ def test_depth_maps_with_true_cameras(synthetic_scene, method, good_fraction):
         depth_range = (0.8 * finite.min(), 1.2 * finite.max())
         if method == "sgbm":
             depth, confidence = sgbm_depth(gray[ref.name], ref.K, sources, depth_range, SgbmOptions())
+        elif method == "patchmatch":
+            depth, confidence, normals = patchmatch(gray[ref.name], ref.K, sources, depth_range, PatchMatchOptions())
+            has = np.isfinite(depth)
+            assert (confidence[has] >= PatchMatchOptions().min_ncc).all()
+            assert np.allclose(np.linalg.norm(normals[has], axis=1), 1, atol=1e-4)
+            u, v = np.meshgrid(np.arange(depth.shape[1]) + 0.5, np.arange(depth.shape[0]) + 0.5)
+            rays = np.dstack([u, v, np.ones(depth.shape)]) @ np.linalg.inv(ref.K).T
+            assert (np.sum(normals * rays, axis=2)[has] < 0).all()
         else:
             depth, confidence = plane_sweep(gray[ref.name], ref.K, sources, depth_range, PlaneSweepOptions())
             assert (confidence[np.isfinite(depth)] >= 0.4).all()
