@@ -1,18 +1,22 @@
 """Dense reconstruction: recon's default preset from the sparse model to the fused cloud, measured.
 
-    python bench/dense.py [--datasets fountain_p11_small,temple_sparse_ring] [--synthetic object]
-                          [--set dense.method=sgbm ...]
+    python bench/dense.py [--datasets fountain_p11_small,temple_sparse_ring] [--synthetic object,building]
+                          [--size 800x600] [--views 24] [--scene-dir DIR] [--poses ours,true]
+                          [--methods planesweep,patchmatch] [--tolerances 0.01,0.02] [--set dense.KEY=VALUE ...]
 
 Per real dataset (in ``$RECON_DATA`` or ``../shared/datasets``): our SfM, then the dense and fusion
 stages, timed (wall, peak memory of the driver and of the workers), the fused point count, and
 ``pycolmap.stereo_fusion`` run on our own depth maps (point count, and accuracy/completeness of the
 two clouds against each other at 0.5 % of the scene extent). On temple: the fraction of fused points
 inside the object's bounding box from its README, after a Sim(3) of our cameras onto the true ones.
-On synthetic scenes: F1 at 0.5 % of the extent of the fused cloud and of the mesh, with our own SfM
-poses and with the true ones (points triangulated by pycolmap from our matches), and per view the
-share of textured pixels within 1 % of the true depth (also asserted by tests/mvs/test_dense.py).
-The OpenMVS anchor (DensifyPointCloud on fountain at 768×512 on these 2 cores: 164 s, 568 000 points,
-358 MB) comes from the dense issue; it is not rerun here.
+On synthetic scenes (rendered by ``recon synth`` at ``--size`` and ``--views``, or read from
+``--scene-dir``), with our SfM poses and/or the true ones (points triangulated by pycolmap from our
+matches), per dense method, each in a fresh process: the dense, fusion and mesh stages' wall time and
+the peak memory of the driver and of the workers, then F1, accuracy and completeness of the fused
+cloud and of the mesh at two tolerances (default 0.2 % and 0.5 % of the scene's extent), and per view
+the share of textured pixels within 1 % of the true depth (also asserted by tests/mvs/test_dense.py).
+The OpenMVS anchors (DensifyPointCloud on these 2 cores: fountain at 768×512 164 s, 568 000 points,
+358 MB; the dense issue's scenes) come from the issues; OpenMVS is not rerun here.
 """
 
 from __future__ import annotations

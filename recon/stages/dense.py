@@ -184,8 +184,6 @@ class DepthViews(Sequence):
     def __getitem__(self, i):
         from recon.mvs.fusion import DepthView
 
-        if isinstance(i, slice):
-            return [self[k] for k in range(*i.indices(len(self)))]
         v, ws = self._record[i], self._ws
         depth = read_colmap_array(ws.depth_map_path(v["name"]))
         depth = np.where(depth > 0, depth, np.inf).astype(np.float32)
