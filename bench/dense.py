@@ -258,6 +258,23 @@ def depth_shares(ws, scene: Path) -> dict[str, float]:
     return shares
 
 
+def mesh_accuracy(cloud_path: Path, mesh_path: Path, tolerances: list[float]) -> list[float]:
+    """Share of the cloud's points within each tolerance of the mesh's surface (exact point-to-triangle
+    distances): the scene's 200 000 GT points lie centimetres apart on a street, which caps an accuracy
+    measured against them."""
+    import open3d as o3d
+
+    from recon.io.ply import read_point_cloud
+
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    points = read_point_cloud(cloud_path).points
+    distance = np.concatenate([scene.compute_distance(o3d.core.Tensor(points[k : k + 1_000_000].astype(np.float32)))
+                               .numpy() for k in range(0, len(points), 1_000_000)])
+    return [float((distance <= t).mean()) for t in tolerances]
+
+
 def score(name: str, label: str, ws, scene: Path, tmp: Path, tolerances: list[float]) -> None:
     """F1, accuracy and completeness of the fused cloud and of the mesh (sampled) against the scene's
     truth at ``tolerances`` (m), and the depth maps' share of good pixels."""
@@ -283,6 +300,11 @@ def score(name: str, label: str, ws, scene: Path, tmp: Path, tolerances: list[fl
         print(f"  {label} {kind}: " + "; ".join(
             f"@{t:.3g} m F1 {r['f1'][k]:.3f} (accuracy {r['accuracy'][k]:.3f}, completeness {r['completeness'][k]:.3f})"
             for k, t in enumerate(tolerances)), flush=True)
+        if label.startswith("true poses"):  # in the scene's frame: accuracy to the exact mesh too
+            accuracy = mesh_accuracy(path, scene / "gt" / "mesh.ply", tolerances)
+            f1 = [2 * a * c / (a + c) if a + c else 0.0 for a, c in zip(accuracy, r["completeness"])]
+            print(f"  {label} {kind}, accuracy to the exact mesh (unaligned): " + "; ".join(
+                f"@{t:.3g} m {a:.3f} (F1 {f:.3f})" for t, a, f in zip(tolerances, accuracy, f1)), flush=True)
     shares = np.array(list(depth_shares(ws, scene).values()))
     print(f"  {label} depth maps: textured pixels within 1 % of the true depth per view: min {shares.min():.3f}, "
           f"median {np.median(shares):.3f}, {int((shares >= 0.8).sum())} of {len(shares)} views ≥ 0.8", flush=True)
