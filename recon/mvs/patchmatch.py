@@ -203,6 +203,19 @@ def _cost(x, y, depth, n0, n1, n2, Kinv, A, b, srcs, shapes, count, offsets, val
     return total / taken if taken else NO_COST
 
 
+@njit(cache=True)
+def _unpack(params):
+    """(patch radius, sample step, best k, σ colour, σ space, cos of the largest slant, seed)."""
+    return (int(params[0]), int(params[1]), int(params[2]), params[3], params[4], params[5], int(params[6]))
+
+
+@njit(cache=True)
+def _scratch(radius, step, n_sources):
+    """Buffers for one pixel's patch (offsets, values, weights) and its per-source costs."""
+    size = (2 * radius // step + 1) ** 2
+    return np.empty((size, 2), np.int64), np.empty(size), np.empty(size), np.empty(n_sources)
+
+
 # neighbours of the other colour a pixel takes planes from: near and far along the rows and columns
 _NEIGHBOURS = np.array([[0, -1], [0, 1], [-1, 0], [1, 0], [0, -5], [0, 5], [-5, 0], [5, 0]], np.int64)
 
@@ -212,13 +225,8 @@ def _iterate(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near,
     """One red-black iteration: each colour in turn, every pixel of it takes the best of its plane, its
     neighbours' planes and random perturbations."""
     h, w = ref.shape
-    radius, step, best_k = int(params[0]), int(params[1]), int(params[2])
-    sigma_color, sigma_space, max_cos, seed = params[3], params[4], params[5], int(params[6])
-    size = (2 * radius // step + 1) ** 2
-    offsets = np.empty((size, 2), np.int64)
-    values = np.empty(size)
-    weights = np.empty(size)
-    costs = np.empty(A.shape[0])
+    radius, step, best_k, sigma_color, sigma_space, max_cos, seed = _unpack(params)
+    offsets, values, weights, costs = _scratch(radius, step, A.shape[0])
     shrink = 0.5 ** it
     for colour in range(2):
         for y in range(h):
@@ -281,13 +289,8 @@ def _initialise(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, ne
     """Random planes within the depth range, the sparse ``seeds`` (x, y, depth; OpenCV pixels) facing
     the camera where they are; then every pixel's cost."""
     h, w = ref.shape
-    radius, step, best_k = int(params[0]), int(params[1]), int(params[2])
-    sigma_color, sigma_space, max_cos, seed = params[3], params[4], params[5], int(params[6])
-    size = (2 * radius // step + 1) ** 2
-    offsets = np.empty((size, 2), np.int64)
-    values = np.empty(size)
-    weights = np.empty(size)
-    costs = np.empty(A.shape[0])
+    radius, step, best_k, sigma_color, sigma_space, max_cos, seed = _unpack(params)
+    offsets, values, weights, costs = _scratch(radius, step, A.shape[0])
     for y in range(h):
         for x in range(w):
             r0 = Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2]
