@@ -260,8 +260,8 @@ def depth_shares(ws, scene: Path) -> dict[str, float]:
 
 def mesh_accuracy(cloud_path: Path, mesh_path: Path, tolerances: list[float]) -> list[float]:
     """Share of the cloud's points within each tolerance of the mesh's surface (exact point-to-triangle
-    distances): the scene's 200 000 GT points lie centimetres apart on a street, which caps an accuracy
-    measured against them."""
+    distances): the street's GT points lie 3.3 cm apart (median), which caps an accuracy measured
+    against them at a few centimetres."""
     import open3d as o3d
 
     from recon.io.ply import read_point_cloud
