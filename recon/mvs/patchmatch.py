@@ -39,7 +39,7 @@ class PatchMatchOptions:
     coarse_iterations: int = 3  # at each coarser level
     levels: int = 2            # resolution levels (1: full resolution only)
     best_k: int = 2            # best sources averaged per plane
-    min_ncc: float = 0.5       # of the final plane
+    min_ncc: float = 0.4       # of the final plane (the dense stage passes dense.min_ncc)
     min_texture: float = 1.5   # grey-level std over the patch
     sigma_color: float = 12.0  # bilateral weights: grey levels ...
     sigma_space: float = 5.0   # ... and px
