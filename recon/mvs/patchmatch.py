@@ -15,7 +15,7 @@ depth, facing the camera), or random planes within the depth range. Pixels whose
 ``min_ncc`` or whose window has no texture get no depth; fusion's multi-view consistency does the rest.
 
 Randomness is a hash of (pixel, iteration, draw): runs are reproducible and independent of threads.
-Pixel coordinates in the kernels are OpenCV's (centres at integers).
+Pixel coordinates in the kernels are OpenCV's (centres at integers); K is upper-triangular (PINHOLE).
 """
 
 from __future__ import annotations
