@@ -113,7 +113,7 @@ def build_mesh(name: str):
         parts = [_box((40.0, 16.0, 0.05), (0, 0, -0.025))]
         for side in (1, -1):
             x = -18.0
-            for k, (width, setback, height) in enumerate(STREET_BLOCKS[::side]):
+            for width, setback, height in STREET_BLOCKS[::side]:
                 parts.append(_box((width, 4.0, height), (x + width / 2, side * (5.0 + setback + 2.0), height / 2)))
                 x += width
         tower = o3d.geometry.TriangleMesh.create_cylinder(1.4, 10.0, resolution=48)  # a curved façade

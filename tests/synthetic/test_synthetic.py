@@ -145,3 +145,20 @@ def test_rings_cameras_lie_on_three_elevations_looking_at_the_object():
         assert v.R[2] @ (-offset / np.linalg.norm(offset)) == pytest.approx(1.0)
     assert sorted({round(e, 6) for e in elevations}) == pytest.approx(list(RING_ELEVATIONS_DEG))
     assert [round(e) for e in elevations[:3]] == [12, 30, 52] and len({v.name for v in views}) == 30
+
+
+def test_street_cameras_walk_down_the_street_looking_left_and_right_in_turn():
+    from recon.synthetic.scenes import build_mesh, cameras
+
+    views = cameras("street")
+    assert len(views) == 20
+    centres = np.array([v.center for v in views])
+    assert np.all(np.diff(centres[:, 0]) > 0) and np.allclose(centres[:, 2], 1.7)
+    for i, v in enumerate(views):
+        axis = v.R[2]  # the optical axis in the world
+        yaw = np.degrees(np.arctan2(axis[1], axis[0]))
+        assert yaw == pytest.approx(30.0 if i % 2 == 0 else -30.0)
+        assert axis[2] < 0  # slightly down, at the ground ahead
+    mesh = build_mesh("street")
+    lo, hi = mesh.get_min_bound(), mesh.get_max_bound()
+    assert hi[0] - lo[0] == pytest.approx(40.0) and hi[2] == pytest.approx(10.0)  # the ground, the tower's top
