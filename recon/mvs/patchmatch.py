@@ -107,6 +107,12 @@ def _random_normal(seed, y, x, it, k, r0, r1, max_cos):
 
 
 @njit(cache=True)
+def _ray(Kinv, x, y):
+    """(x, y) of the ray K⁻¹ (x, y, 1) through pixel (x, y), whose z is 1 (K upper-triangular)."""
+    return Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2], Kinv[1, 1] * y + Kinv[1, 2]
+
+
+@njit(cache=True)
 def _patch(ref, x, y, radius, step, sigma_color, sigma_space, offsets, values, weights):
     """The reference patch around (x, y): sample offsets inside the image, their grey values and
     bilateral weights; returns their count."""
@@ -135,8 +141,7 @@ def _cost(x, y, depth, n0, n1, n2, Kinv, A, b, srcs, shapes, count, offsets, val
     """Multi-view cost (mean of the best ``best_k`` sources' 1 − NCC) of the plane through pixel
     (x, y) at ``depth`` with normal n, for the reference patch given by ``offsets``/``values``/
     ``weights``; ``NO_COST`` where it is not seen."""
-    r0 = Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2]
-    r1 = Kinv[1, 1] * y + Kinv[1, 2]
+    r0, r1 = _ray(Kinv, x, y)
     c = depth * (n0 * r0 + n1 * r1 + n2)
     if depth <= 0 or c >= -1e-12:
         return NO_COST
@@ -234,8 +239,7 @@ def _iterate(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near,
                 if not textured[y, x]:
                     continue
                 count = _patch(ref, x, y, radius, step, sigma_color, sigma_space, offsets, values, weights)
-                r0 = Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2]
-                r1 = Kinv[1, 1] * y + Kinv[1, 2]
+                r0, r1 = _ray(Kinv, x, y)
                 bd, b0, b1, b2, bc = depth[y, x], normal[y, x, 0], normal[y, x, 1], normal[y, x, 2], cost[y, x]
                 # propagation: the planes of the neighbours, at this pixel
                 for k in range(_NEIGHBOURS.shape[0]):
@@ -243,8 +247,7 @@ def _iterate(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near,
                     if yy < 0 or yy >= h or xx < 0 or xx >= w or cost[yy, xx] >= NO_COST:
                         continue
                     q0, q1, q2 = normal[yy, xx, 0], normal[yy, xx, 1], normal[yy, xx, 2]
-                    s0 = Kinv[0, 0] * xx + Kinv[0, 1] * yy + Kinv[0, 2]
-                    s1 = Kinv[1, 1] * yy + Kinv[1, 2]
+                    s0, s1 = _ray(Kinv, xx, yy)
                     c = depth[yy, xx] * (q0 * s0 + q1 * s1 + q2)
                     facing = q0 * r0 + q1 * r1 + q2
                     if facing >= -1e-9:
@@ -293,8 +296,7 @@ def _initialise(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, ne
     offsets, values, weights, costs = _scratch(radius, step, A.shape[0])
     for y in range(h):
         for x in range(w):
-            r0 = Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2]
-            r1 = Kinv[1, 1] * y + Kinv[1, 2]
+            r0, r1 = _ray(Kinv, x, y)
             if depth[y, x] <= 0:  # not given by a coarser level
                 inv = 1.0 / far + _uniform(seed, y, x, 1000, 0) * (1.0 / near - 1.0 / far)
                 depth[y, x] = 1.0 / inv
@@ -302,8 +304,7 @@ def _initialise(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, ne
     for k in range(seeds.shape[0]):
         x, y = int(seeds[k, 0] + 0.5), int(seeds[k, 1] + 0.5)
         if 0 <= x < w and 0 <= y < h and near <= seeds[k, 2] <= far:
-            r0 = Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2]
-            r1 = Kinv[1, 1] * y + Kinv[1, 2]
+            r0, r1 = _ray(Kinv, x, y)
             rn = np.sqrt(r0 * r0 + r1 * r1 + 1.0)
             depth[y, x] = seeds[k, 2]
             normal[y, x, 0], normal[y, x, 1], normal[y, x, 2] = -r0 / rn, -r1 / rn, -1.0 / rn
@@ -327,11 +328,9 @@ def _upsample(depth_c, normal_c, Kinv_c, Kinv, depth, normal):
         for x in range(w):
             xc = min(wc - 1, (x * wc) // w)
             n0, n1, n2 = normal_c[yc, xc, 0], normal_c[yc, xc, 1], normal_c[yc, xc, 2]
-            s0 = Kinv_c[0, 0] * xc + Kinv_c[0, 1] * yc + Kinv_c[0, 2]
-            s1 = Kinv_c[1, 1] * yc + Kinv_c[1, 2]
+            s0, s1 = _ray(Kinv_c, xc, yc)
             c = depth_c[yc, xc] * (n0 * s0 + n1 * s1 + n2)
-            r0 = Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2]
-            r1 = Kinv[1, 1] * y + Kinv[1, 2]
+            r0, r1 = _ray(Kinv, x, y)
             facing = n0 * r0 + n1 * r1 + n2
             if depth_c[yc, xc] > 0 and facing < -1e-9:
                 depth[y, x] = c / facing
