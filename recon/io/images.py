@@ -226,7 +226,7 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
-    """An 8-bit image (grey, or BGR as OpenCV holds it) as PNG, atomically."""
+    """An 8- or 16-bit image (grey, or BGR as OpenCV holds it) as PNG, atomically."""
     import cv2
 
     from recon import ReconError

@@ -12,8 +12,9 @@ a workspace's results in one format, into an output folder.
     glb | obj   OUT/mesh.glb | OUT/mesh.obj from ``mesh/mesh.ply``, Y up (glTF's frame, ``export.up``), with
                 vertex normals; the GLB with vertex colours (OBJ has no standard for them)
     nerfstudio  OUT/transforms.json and OUT/images/*.png: the registered images undistorted to PINHOLE
-                (longest side ≤ ``max_size`` px; 0 keeps the size), poses from ``sparse/0``, and the sparse
-                points OUT/sparse_pc.ply (``ply_file_path``)
+                (longest side ≤ ``max_size`` px; 0 keeps the size), poses from ``sparse/0``, the sparse
+                points OUT/sparse_pc.ply (``ply_file_path``), the dense depth maps as OUT/depths/*
+                (``depth_file_path``), and OUT/images_N/, OUT/depths_N/ downscaled 2, 4 and 8 times
 """
 
 from __future__ import annotations
@@ -42,7 +43,6 @@ def _model(ws):
 def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 0) -> list[Path]:
     """Write ``fmt`` of workspace ``root`` into folder ``out``; returns the files written."""
     from recon.io.colmap_model import write_reconstruction
-    from recon.io.ply import PointCloud, write_ply
     from recon.workspace import Workspace
 
     ws, out = Workspace(root), Path(out)
@@ -65,10 +65,7 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
         if fused.exists():
             shutil.copyfile(fused, out / "fused.ply")
             return [out / "fused.ply"]
-        rec = _model(ws)
-        pts = list(rec.points3D.values())
-        write_ply(out / "sparse.ply", PointCloud(np.array([p.xyz for p in pts]),
-                                                 np.array([p.color for p in pts], np.uint8)))
+        _write_sparse_points(_model(ws), out / "sparse.ply")
         return [out / "sparse.ply"]
     if fmt in ("glb", "obj"):
         source = ws.mesh_path
@@ -80,19 +77,66 @@ def export(root: Path, fmt: str, out: Path, text: bool = False, max_size: int = 
         target = out / f"mesh.{fmt}"
         _write_oriented(mesh, target, T)
         return [target]
-    from recon.io.nerfstudio import write_transforms
+    return _nerfstudio(ws, _model(ws), out, max_size)
+
+
+def _nerfstudio(ws, rec, out: Path, max_size: int) -> list[Path]:
+    """nerfstudio's data folder: transforms.json, images/ (undistorted) and images_2|4|8/, depths/ and
+    depths_2|4|8/ from the dense depth maps where the workspace has them, and sparse_pc.ply."""
+    import cv2
+
+    from recon.io import nerfstudio as ns
+    from recon.io.images import write_png
     from recon.mvs.views import load_views
 
-    rec = _model(ws)
     views, _ = load_views(rec, ws.images_dir, out / "images", max_size)
     ids = {im.name: image_id for image_id, im in rec.images.items()}
-    frames = [{"file_path": f"images/{Path(v.name).stem}.png", "K": v.K, "R": v.R, "t": v.t,
-               "width": v.width, "height": v.height, "colmap_im_id": ids[v.name]} for v in views]
+    dense = {v["name"]: v for v in read_json(ws.views_path) or [] if ws.depth_map_path(v["name"]).exists()}
+    suffix = ns.depth_suffix(max((dense[v.name]["depth_range"][1] for v in views if v.name in dense), default=0))
+    frames, written = [], []
+    for v in views:
+        stem = Path(v.name).stem
+        frame = {"file_path": f"images/{stem}.png", "K": v.K, "R": v.R, "t": v.t, "width": v.width,
+                 "height": v.height, "colmap_im_id": ids[v.name]}
+        image = cv2.imread(str(out / frame["file_path"]), cv2.IMREAD_COLOR)
+        for factor in ns.DOWNSCALES:
+            write_png(out / f"images_{factor}" / f"{stem}.png", ns.downscale(image, factor))
+        written += [out / frame["file_path"]] + [out / f"images_{f}" / f"{stem}.png" for f in ns.DOWNSCALES]
+        if v.name in dense:
+            depth = _depth_at(ws, dense[v.name], v.K, v.width, v.height)
+            frame["depth_file_path"] = f"depths/{stem}{suffix}"
+            ns.write_depth(out / frame["depth_file_path"], depth)
+            for factor in ns.DOWNSCALES:
+                ns.write_depth(out / f"depths_{factor}" / f"{stem}{suffix}", ns.downscale_depth(depth, factor))
+            written += [out / frame["depth_file_path"]] + [out / f"depths_{f}" / f"{stem}{suffix}" for f in ns.DOWNSCALES]
+        frames.append(frame)
+    _write_sparse_points(rec, out / "sparse_pc.ply")
+    ns.write_transforms(out / "transforms.json", frames, "sparse_pc.ply")
+    return [out / "transforms.json", out / "sparse_pc.ply"] + written
+
+
+def _write_sparse_points(rec, path: Path) -> None:
+    from recon.io.ply import PointCloud, write_ply
+
     points = list(rec.points3D.values())
-    write_ply(out / "sparse_pc.ply", PointCloud(np.array([p.xyz for p in points]),
-                                                np.array([p.color for p in points], np.uint8)))
-    write_transforms(out / "transforms.json", frames, "sparse_pc.ply")
-    return [out / "transforms.json", out / "sparse_pc.ply"] + [out / f["file_path"] for f in frames]
+    write_ply(path, PointCloud(np.array([p.xyz for p in points]), np.array([p.color for p in points], np.uint8)))
+
+
+def _depth_at(ws, view: dict, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The dense depth map of ``view`` (a views.json record) resampled, nearest, onto the pixels of the same
+    camera with intrinsics ``K`` and size ``width``×``height`` (z depth does not change with K); 0 where
+    it has none."""
+    import cv2
+
+    from recon.io.maps import read_colmap_array
+
+    depth = read_colmap_array(ws.depth_map_path(view["name"]))
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    H = np.asarray(view["K"]) @ np.linalg.inv(K)  # pixels of ``K`` → pixels of the dense map
+    x = H[0, 0] * u + H[0, 1] * v + H[0, 2]
+    y = H[1, 0] * u + H[1, 1] * v + H[1, 2]
+    return cv2.remap(depth, (x - 0.5).astype(np.float32), (y - 0.5).astype(np.float32), cv2.INTER_NEAREST,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def _colmap_dense(rec, images_dir: Path, out: Path) -> list[Path]:

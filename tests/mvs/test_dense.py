@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -230,6 +231,54 @@ def test_recon_export_formats(dense_run, tmp_path, capsys):
         camera = ours.cameras[image.camera_id]
         assert frame["fl_x"] == pytest.approx(camera.focal_length_x)
         assert ours.images[frame["colmap_im_id"]].name == image.name
+
+
+def test_nerfstudio_export_as_its_dataparser_reads_it(dense_run, tmp_path, capsys):
+    """transforms.json read the way nerfstudio's ``nerfstudio-data`` parser reads it, field by field: the
+    camera model is one it knows, every frame has a 4×4 rigid ``transform_matrix`` and per-frame intrinsics;
+    for downscale factor N it opens ``images_N/NAME`` and ``depths_N/NAME`` and expects ``int(h / N)`` ×
+    ``int(w / N)`` pixels; depths (cv2 ``IMREAD_ANYDEPTH`` × ``depth_unit_scale_factor`` 1e-3) are z along
+    the camera's axis. Checked against the sparse points: projected with the frame's OpenGL camera, they
+    land on a pixel whose stored depth is their own (the depth maps come from the dense stage, not from
+    these points); ``ply_file_path`` holds them in the frames' world."""
+    import pycolmap
+
+    _, ws = dense_run
+    out = tmp_path / "ns"
+    assert main(["export", str(ws.root), "--format", "nerfstudio", "-o", str(out), "--max-size", "400"]) == 0
+    capsys.readouterr()
+    meta = json.loads((out / "transforms.json").read_text())
+    assert meta["camera_model"] in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE")  # nerfstudio's CAMERA_MODEL_TO_TYPE
+    assert all(meta[k] == 0.0 for k in ("k1", "k2", "p1", "p2"))
+    rec = pycolmap.Reconstruction(str(ws.root / "sparse" / "0"))
+    sparse = read_point_cloud(out / meta["ply_file_path"]).points
+    assert np.allclose(np.sort(sparse, axis=0), np.sort([p.xyz for p in rec.points3D.values()], axis=0), atol=1e-5)
+    errors, known = [], 0
+    for frame in meta["frames"]:
+        c2w = np.array(frame["transform_matrix"], float)
+        assert c2w.shape == (4, 4) and np.allclose(c2w[3], [0, 0, 0, 1])
+        assert np.allclose(c2w[:3, :3].T @ c2w[:3, :3], np.eye(3), atol=1e-9) and np.linalg.det(c2w[:3, :3]) > 0
+        assert max(frame["w"], frame["h"]) <= 400 and isinstance(frame["w"], int) and isinstance(frame["h"], int)
+        for n in (1, 2, 4, 8):
+            image = out / (frame["file_path"] if n == 1 else f"images_{n}/{Path(frame['file_path']).name}")
+            depth = out / (frame["depth_file_path"] if n == 1 else f"depths_{n}/{Path(frame['depth_file_path']).name}")
+            shape = (int(frame["h"] / n), int(frame["w"] / n))
+            assert cv2.imread(str(image)).shape[:2] == shape, image
+            assert cv2.imread(str(depth), cv2.IMREAD_ANYDEPTH).shape == shape, depth
+        stored = cv2.imread(str(out / frame["depth_file_path"]), cv2.IMREAD_ANYDEPTH).astype(np.float64) * 1e-3
+        image = rec.images[frame["colmap_im_id"]]
+        X = np.array([rec.points3D[p.point3D_id].xyz for p in image.points2D if p.has_point3D()])
+        camera = (X - c2w[:3, 3]) @ c2w[:3, :3]  # OpenGL camera axes: x right, y up, looking along −z
+        z = -camera[:, 2]
+        u = frame["fl_x"] * camera[:, 0] / z + frame["cx"]
+        v = frame["fl_y"] * -camera[:, 1] / z + frame["cy"]
+        inside = (u >= 0) & (u < frame["w"]) & (v >= 0) & (v < frame["h"]) & (z > 0)
+        assert inside.mean() > 0.95
+        d = stored[v[inside].astype(int), u[inside].astype(int)]
+        known += int((d > 0).sum())
+        errors.append(np.abs(d[d > 0] - z[inside][d > 0]) / z[inside][d > 0])
+    errors = np.concatenate(errors)
+    assert known > 500 and np.median(errors) < 0.01 and np.mean(errors < 0.03) > 0.8, (known, np.median(errors))
 
 
 def test_dense_resumes_per_view(dense_run, tmp_path):
