@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import logging
+import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from recon.synthetic.datasets import shared_datasets_dir
@@ -86,3 +88,21 @@ def synthetic_scene(tmp_path_factory):
         return cache[key]
 
     return get
+
+
+def report_pictures(page: str, alt: str) -> list[np.ndarray]:
+    """The pictures embedded in a report page whose alt text matches ``alt`` (a regex), as RGB arrays."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    found = re.findall(rf'<img alt="{alt}"[^>]*src="data:image/[a-z]+;base64,([^"]+)"', page)
+    return [np.asarray(Image.open(io.BytesIO(base64.b64decode(b))).convert("RGB")) for b in found]
+
+
+def drawn_share(rgb: np.ndarray) -> tuple[float, float]:
+    """(share of a render's pixels that are not background, share of it inside their bounding box)."""
+    foreground = (rgb < 245).any(axis=2)
+    rows, cols = np.nonzero(foreground)
+    return float(foreground.mean()), float((np.ptp(rows) + 1) * (np.ptp(cols) + 1) / foreground.size)

@@ -236,3 +236,13 @@ def write_png(path: Path, image: np.ndarray) -> None:
     if not ok:
         raise ReconError(f"{path}: PNG encoding failed")
     write_bytes(Path(path), data.tobytes())
+
+
+def thumbnail(path: Path, size: int) -> np.ndarray:
+    """The image at ``path`` as it should be viewed (EXIF orientation applied), RGB8, its longest side at
+    most ``size`` px; JPEGs are decoded at reduced scale."""
+    with Image.open(path) as img:
+        img.draft("RGB", (size, size))
+        small = ImageOps.exif_transpose(img).convert("RGB")
+        small.thumbnail((size, size))
+        return np.asarray(small)

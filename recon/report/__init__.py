@@ -19,14 +19,21 @@ SECTIONS = ("overview", "images", "features", "matches", "sparse", "check", "dep
             "evaluation", "viewer")
 
 
-def _img(png: bytes, alt: str, width: int | None = None) -> str:
+class _Html(str):
+    """A table cell that is already HTML (not escaped)."""
+
+
+def _img(data: bytes, alt: str, width: int | None = None, mime: str = "image/png") -> str:
     size = f' width="{width}"' if width else ""
-    return f'<img alt="{html.escape(alt)}"{size} src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+    return f'<img alt="{html.escape(alt)}"{size} src="data:{mime};base64,{base64.b64encode(data).decode()}">'
 
 
 def _table(header: list[str], rows: list[list]) -> str:
+    def cell(c):
+        return c if isinstance(c, _Html) else html.escape(str(c))
+
     head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    body = "".join("<tr>" + "".join(f"<td>{cell(c)}</td>" for c in r) + "</tr>" for r in rows)
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
@@ -57,11 +64,27 @@ def _overview(ws, summary) -> str:
 def _images(ws) -> str:
     ingest = read_json(ws.ingest_path) or {}
     used = ingest.get("images", [])
-    rows = [[i.get("name"), f"{i.get('width')}×{i.get('height')}", i.get("camera_id"), "used"] for i in used]
+    rows = [[_thumbnail(ws.images_dir / i["name"]), i.get("name"), f"{i.get('width')}×{i.get('height')}",
+             i.get("camera_id"), "used"] for i in used]
     rejected = ingest.get("rejected", {})
     items = rejected.items() if isinstance(rejected, dict) else [(r.get("name"), r.get("reason")) for r in rejected]
-    rows += [[name, "", "", f"rejected: {reason}"] for name, reason in items]
-    return f"<p>{len(used)} used, {len(rows) - len(used)} rejected.</p>" + _table(["image", "size", "camera", "status"], rows)
+    rows += [["", name, "", "", f"rejected: {reason}"] for name, reason in items]
+    return (f"<p>{len(used)} used, {len(rows) - len(used)} rejected.</p>"
+            + _table(["", "image", "size", "camera", "status"], rows))
+
+
+def _thumbnail(path: Path, size: int = 96) -> _Html:
+    """A small JPEG of an image as the model sees it (EXIF orientation applied), or nothing if unreadable."""
+    import cv2
+
+    from recon.io.images import thumbnail
+
+    try:
+        rgb = thumbnail(path, size)
+    except (OSError, ValueError):
+        return _Html("")
+    ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 80])
+    return _Html(_img(jpeg.tobytes(), path.name, mime="image/jpeg") if ok else "")
 
 
 def _features_and_matches(ws) -> tuple[str, str]:
@@ -138,7 +161,7 @@ def _sparse(ws, summary) -> tuple[str, object]:
     unregistered = summary.get("stages", {}).get("sfm", {}).get("counts", {}).get("unregistered", {})
     if unregistered:
         body += "<p>Not registered:</p>" + _table(["image", "reason"], [[k, v] for k, v in unregistered.items()])
-    body += "".join(_img(png, "sparse model render", 480) for png in render(pts, cols, cameras=_cameras(rec)))
+    body += "".join(_img(png, "sparse model render") for png in render(pts, cols, cameras=_cameras(rec)))
     body += _img(figure_png(lambda ax: (ax.hist(errors, bins=40, color="#4472c4"), ax.set_xlabel("reprojection error (px)"),
                                         ax.set_ylabel("points"))), "reprojection error histogram", 480)
     body += _img(figure_png(lambda ax: (ax.hist(tracks, bins=range(2, max(tracks, default=2) + 2), color="#70ad47"),
@@ -173,7 +196,6 @@ def _check(ws) -> str:
 
 def _depth(ws) -> str:
     from recon.io.maps import read_colmap_array
-    from recon.report.render import colour_map
 
     views = read_json(ws.views_path)
     if not views:
@@ -185,24 +207,26 @@ def _depth(ws) -> str:
         if not path.exists():
             continue
         depth = read_colmap_array(path)
-        depth = np.where(depth > 0, depth, np.nan)
-        lo, hi = v["depth_range"]
-        pictures = [_thumb(colour_map(depth, lo, hi), f"depth {v['name']}")]
+        pictures = [_map_figure(np.where(depth > 0, depth, np.nan), *v["depth_range"], "depth (model units)",
+                                f"depth {v['name']}")]
         if conf.exists():
-            pictures.append(_thumb(colour_map(read_colmap_array(conf), 0, 1), f"confidence {v['name']}"))
-        cells.append(f"<figure>{''.join(pictures)}<figcaption>{html.escape(v['name'])}: depth "
-                     f"{lo:.3g}–{hi:.3g}, NCC</figcaption></figure>")
+            pictures.append(_map_figure(read_colmap_array(conf), 0, 1, "NCC", f"confidence {v['name']}"))
+        cells.append(f"<figure>{''.join(pictures)}<figcaption>{html.escape(v['name'])}</figcaption></figure>")
     return "".join(cells) or "<p>No depth maps.</p>"
 
 
-def _thumb(rgb: np.ndarray, alt: str) -> str:
-    import cv2
+def _map_figure(values: np.ndarray, lo: float, hi: float, label: str, alt: str) -> str:
+    """A map in the turbo colours from ``lo`` to ``hi`` with its colour bar (unknown pixels black)."""
+    from recon.report.render import figure_png
 
-    from recon.report.render import png_bytes
+    def draw(ax):
+        ax.set_facecolor("black")
+        shown = ax.imshow(values, cmap="turbo", vmin=lo, vmax=hi, interpolation="nearest")
+        ax.figure.colorbar(shown, ax=ax, label=label, fraction=0.04, pad=0.02)
+        ax.axis("off")
 
-    scale = 240 / max(rgb.shape[:2])
-    small = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else rgb
-    return _img(png_bytes(small), alt)
+    aspect = values.shape[1] / max(values.shape[0], 1)
+    return _img(figure_png(draw, size=(2.0 * aspect + 0.9, 2.0)), alt)
 
 
 def _dense_and_mesh(ws, rec) -> tuple[str, str, tuple]:
@@ -216,7 +240,7 @@ def _dense_and_mesh(ws, rec) -> tuple[str, str, tuple]:
         cloud = read_point_cloud(fused)
         pick = np.random.default_rng(0).choice(len(cloud), min(len(cloud), 60_000), replace=False)
         dense = (f"<p>{len(cloud)} fused points.</p>"
-                 + "".join(_img(p, "fused cloud render", 480) for p in render(cloud.points[pick], cloud.colors[pick],
+                 + "".join(_img(p, "fused cloud render") for p in render(cloud.points[pick], cloud.colors[pick],
                                                                              cameras=cams)))
         viewer = (cloud.points[pick], cloud.colors[pick])
     else:
@@ -227,7 +251,7 @@ def _dense_and_mesh(ws, rec) -> tuple[str, str, tuple]:
 
         mesh = read_mesh(mesh_path)
         text = f"<p>{len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight: {mesh.is_watertight}.</p>"
-        meshes = text + "".join(_img(p, "mesh render", 480) for p in render(mesh=mesh, cameras=cams))
+        meshes = text + "".join(_img(p, "mesh render") for p in render(mesh=mesh, cameras=cams))
     else:
         meshes = "<p>No mesh.</p>"
     if viewer is None and rec is not None and rec.num_points3D():
@@ -248,23 +272,95 @@ def _evaluation(ws, gt: Path | None) -> str:
     return f"<p>Poses against {html.escape(str(gt))}.</p>" + _table(["metric", "value"], rows)
 
 
-def _viewer(data) -> str:
+def _viewer_frame(ws, rec, points: np.ndarray) -> np.ndarray:
+    """4×4 X_view = T X_sfm: the GLB files' Y-up frame (``mesh/transform.json``), or, before the export
+    stage, the cameras' up as +Y."""
+    from recon.geometry import camera_up, y_up_frame
+
+    record = read_json(ws.transform_path)
+    if record:
+        return np.array(record["T"])
+    rotations = [R for R, *_ in _cameras(rec)] if rec is not None else []
+    if not rotations:
+        return np.eye(4)
+    return y_up_frame(camera_up(rotations), rotations[0][2], np.median(points, axis=0))
+
+
+def _textured_mesh(path: Path, max_atlas: int = 2048):
+    """The textured mesh of ``textured.glb`` (its Y-up frame) cut into chunks of at most 65 536 vertices:
+    (vertices, uv, 16-bit faces of each chunk's own vertices, chunks [atlas, first vertex, first index,
+    index count], atlas JPEGs reduced to ``max_atlas`` px)."""
+    import cv2
+    import trimesh
+
+    scene = trimesh.load(path, force="scene")
+    vertices, uv, faces, chunks, atlases = [], [], [], [], []
+    first_vertex = first_index = 0
+    for geometry in scene.dump():
+        texture = getattr(getattr(geometry.visual, "material", None), "baseColorTexture", None)
+        if texture is None or getattr(geometry.visual, "uv", None) is None:
+            continue
+        rgb = np.asarray(texture.convert("RGB"))
+        scale = max_atlas / max(rgb.shape[:2])
+        if scale < 1:
+            rgb = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 85])
+        atlases.append(jpeg.tobytes())
+        f = np.asarray(geometry.faces)
+        order = np.argsort(f.min(axis=1), kind="stable")  # faces of one chart together: few vertices shared
+        for part in np.array_split(order, max(1, -(-len(f) // 21_000))):  # ≤ 63 000 vertices a chunk
+            used, local = np.unique(f[part], return_inverse=True)
+            vertices.append(np.asarray(geometry.vertices)[used])
+            uv.append(np.asarray(geometry.visual.uv)[used])
+            faces.append(local.reshape(-1, 3).astype("<u2"))
+            chunks.append([len(atlases) - 1, first_vertex, first_index, 3 * len(part)])
+            first_vertex, first_index = first_vertex + len(used), first_index + 3 * len(part)
+    if not atlases:
+        return None
+    return np.concatenate(vertices), np.concatenate(uv), np.concatenate(faces), chunks, atlases
+
+
+def _viewer(ws, rec, data) -> str:
+    import json
+
     (points, colors), centres = data if data[0] is not None else ((None, None), data[1])
     if points is None:
         return "<p>Nothing to show.</p>"
-    centre = np.median(points, axis=0)
-    scale = float(np.percentile(np.linalg.norm(points - centre, axis=1), 95)) or 1.0
-    xyz = ((points - centre) / scale).astype("<f4")
-    cams = ((centres - centre) / scale).astype("<f4") if len(centres) else np.zeros((0, 3), "<f4")
-    script = (Path(__file__).with_name("viewer.js")).read_text()
+    T = _viewer_frame(ws, rec, points)
+    points = points @ T[:3, :3].T + T[:3, 3]
+    textured = _textured_mesh(ws.mesh_dir / "textured.glb") if (ws.mesh_dir / "textured.glb").exists() else None
+    shape = textured[0] if textured is not None else points
+    centre = np.median(shape, axis=0)
+    scale = float(np.percentile(np.linalg.norm(shape - centre, axis=1), 95)) or 1.0
 
     def b64(a):
         return base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()
 
-    return (f'<p>Drag to orbit, scroll to zoom ({len(xyz)} points, cameras in red).</p>'
+    def unit(xyz):
+        return ((np.asarray(xyz).reshape(-1, 3) - centre) / scale).astype("<f4")
+
+    cams = unit(centres @ T[:3, :3].T + T[:3, 3]) if len(centres) else np.zeros((0, 3), "<f4")
+    if textured is not None:  # the points are only the fallback: a sample is enough
+        pick = np.random.default_rng(0).choice(len(points), min(len(points), 20_000), replace=False)
+        points, colors = points[pick], colors[pick]
+    attributes = f'data-xyz="{b64(unit(points))}" data-rgb="{b64(colors.astype(np.uint8))}" data-cams="{b64(cams)}"'
+    atlases, what = "", f"{len(points)} points"
+    if textured is not None:
+        vertices, uv, faces, chunks, jpegs = textured
+        xyz = unit(vertices)
+        lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+        quantised = np.round((xyz - lo) / np.maximum(hi - lo, 1e-9) * 65535).astype("<u2")
+        attributes += (f' data-mesh-xyz="{b64(quantised)}" data-mesh-box="{html.escape(json.dumps([*map(float, lo), *map(float, hi)]))}"'
+                       f' data-mesh-uv="{b64(np.round(np.clip(uv, 0, 1) * 65535).astype("<u2"))}"'
+                       f' data-mesh-index="{b64(faces)}" data-mesh-chunks="{html.escape(json.dumps(chunks))}"')
+        atlases = "".join(_img(j, "texture atlas", mime="image/jpeg").replace("<img ", '<img class="viewer-atlas" ', 1)
+                          for j in jpegs)
+        what = f"the textured mesh, {len(faces)} faces (without WebGL2: {len(points)} points)"
+    script = (Path(__file__).with_name("viewer.js")).read_text()
+    return (f'<p>Drag to orbit, scroll to zoom: {what}, cameras in red, Y up.</p>'
             f'<canvas id="viewer-canvas" width="800" height="600"></canvas>'
-            f'<div id="viewer-data" data-xyz="{b64(xyz)}" data-rgb="{b64(colors.astype(np.uint8))}" '
-            f'data-cams="{b64(cams)}"></div><script>{script}</script>')
+            f'<div id="viewer-data" {attributes}></div><div style="display:none">{atlases}</div>'
+            f'<script>{script}</script>')
 
 
 STYLE = """body{font-family:sans-serif;margin:2em;max-width:1100px}table{border-collapse:collapse;font-size:13px}
@@ -290,7 +386,7 @@ def build_report(ws, gt: Path | None = None) -> Path:
         "dense": ("Fused cloud", dense),
         "mesh": ("Mesh", mesh),
         "evaluation": ("Evaluation", _evaluation(ws, gt)),
-        "viewer": ("3D view", _viewer(viewer_data)),
+        "viewer": ("3D view", _viewer(ws, rec, viewer_data)),
     }
     body = "".join(_section(k, *parts[k]) for k in SECTIONS)
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>recon report</title><style>{STYLE}</style>"

@@ -25,9 +25,10 @@ def show(ws, what: str | None = None, screenshot: Path | None = None) -> str:
     import pycolmap
     import pyvista as pv
 
+    from recon.geometry import camera_up
     from recon.io.ply import read_mesh, read_point_cloud
     from recon.report import _cameras
-    from recon.report.render import frustums
+    from recon.report.render import aim, frustums, object_core, outline, view_frames
 
     what = _what(ws, what)
     rec = pycolmap.Reconstruction(str(ws.model_dir(0)))
@@ -50,10 +51,18 @@ def show(ws, what: str | None = None, screenshot: Path | None = None) -> str:
         poly["rgb"] = cols
         p.add_mesh(poly, scalars="rgb", rgb=True, point_size=2)
         extent_points = pts
-    extent = float(np.linalg.norm(np.percentile(extent_points, 98, 0) - np.percentile(extent_points, 2, 0)))
-    lines = frustums(_cameras(rec), 0.05 * extent)
+    cameras = _cameras(rec)
+    core = object_core(extent_points)
+    extent = float(np.linalg.norm(np.ptp(core, axis=0))) or 1.0
+    lines = frustums(cameras, 0.05 * extent)
     if lines is not None:
         p.add_mesh(lines, color="red")
+    # framed on the object, the scene's up (the cameras') up on screen, from the cameras' side
+    up = camera_up([R for R, *_ in cameras]) if cameras else np.array([0.0, 0.0, 1.0])
+    centres = np.array([-R.T @ t for R, t, *_ in cameras]).reshape(-1, 3)
+    (direction, screen_up), = view_frames(core, up, centres, [(-30, 30)])
+    focal, (w_o, h_o) = outline(core, direction, screen_up)
+    aim(p, focal, direction, screen_up, extent, 0.54 * max(h_o, w_o / (1280 / 960)))
     if screenshot is not None:
         screenshot.parent.mkdir(parents=True, exist_ok=True)
         p.screenshot(str(screenshot))

@@ -281,6 +281,22 @@ def test_nerfstudio_export_as_its_dataparser_reads_it(dense_run, tmp_path, capsy
     assert known > 500 and np.median(errors) < 0.01 and np.mean(errors < 0.03) > 0.8, (known, np.median(errors))
 
 
+def test_report_renders_fill_their_panels_and_the_3d_view_holds_the_textured_mesh(dense_run):
+    """The report's renders are framed on the object: the mesh and the fused cloud cover at least a third
+    of every panel's pixels; the 3D view carries the textured mesh (its atlas and 16-bit chunks)."""
+    from recon.report import build_report
+    from tests.conftest import drawn_share, report_pictures
+
+    _, ws = dense_run
+    page = build_report(ws).read_text()
+    for alt in ("mesh render", "fused cloud render"):
+        panels = report_pictures(page, alt)
+        assert len(panels) == 2
+        for rgb in panels:
+            assert drawn_share(rgb)[0] >= 1 / 3, (alt, drawn_share(rgb))
+    assert 'class="viewer-atlas"' in page and "data-mesh-chunks=" in page
+
+
 def test_dense_resumes_per_view(dense_run, tmp_path):
     """A depth map already on disk is not recomputed (a killed dense stage resumes per view)."""
     from recon.config import load_options

@@ -11,7 +11,7 @@ import pytest
 
 from recon.cli import main
 from recon.report import SECTIONS
-from tests.conftest import SAMPLE, copy_images, run_recon
+from tests.conftest import SAMPLE, copy_images, drawn_share, report_pictures, run_recon
 
 FIVE = [f"templeSR000{i}.png" for i in range(1, 6)]
 
@@ -43,15 +43,34 @@ def test_report_is_self_contained_with_every_section(small_run):
     assert "prior focal px" in page and ">768<" in page
 
 
+def test_report_renders_are_framed_on_the_object_and_images_have_thumbnails(small_run):
+    """Every render panel is framed on the reconstruction, not on the camera ring: what is drawn spans at
+    least half of the panel (its bounding box; measured 0.74–0.95 on this 5-view run, whose 240 px mesh
+    is in fragments: ``tests/mvs/test_dense.py`` checks the pixels a whole mesh covers). Each used image
+    has a thumbnail, each depth map a colour bar (the figure is wider than the 4:3 map)."""
+    page = (small_run.root / "report.html").read_text()
+    for alt in ("mesh render", "fused cloud render", "sparse model render"):
+        panels = report_pictures(page, alt)
+        assert len(panels) == 2, alt
+        for rgb in panels:
+            assert drawn_share(rgb)[1] >= 0.5, (alt, drawn_share(rgb))
+    for name in FIVE:
+        assert re.search(rf'<img alt="{name}"[^>]*src="data:image/jpeg;base64,', page), name
+    depth = report_pictures(page, r"depth [^\"]+")
+    assert depth and all(d.shape[1] / d.shape[0] > 4 / 3 + 0.3 for d in depth)
+
+
 def test_report_renders_in_headless_chromium(small_run, tmp_path):
     browser = _chromium()
     url = (small_run.root / "report.html").as_uri()
-    flags = ["--headless", "--no-sandbox", "--disable-gpu"]
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader"]
     dom = subprocess.run([browser, *flags, "--dump-dom", url], capture_output=True, text=True, timeout=120).stdout
     for key in SECTIONS:
         assert f'id="{key}"' in dom
     drawn = re.search(r'data-viewer-pixels="(\d+)"', dom)
-    assert drawn and int(drawn.group(1)) > 1000  # the 3D view drew the cloud
+    assert drawn and int(drawn.group(1)) > 1000  # the 3D view drew the model
+    # with WebGL2 (Chromium's software renderer here) it shows the textured mesh, else the points
+    assert 'data-viewer-mode="textured mesh"' in dom
     shot = tmp_path / "report.png"
     subprocess.run([browser, *flags, "--window-size=1200,4000", f"--screenshot={shot}", url], capture_output=True,
                    timeout=120)
