@@ -1,6 +1,7 @@
 """Texturing measured on a view the reconstruction never saw.
 
     python bench/texture.py [--scene object] [--views 24] [--held-out 5] [--set texture.smoothness=0.5 ...]
+                            [--workspace DIR] [--exposure]
 
 Renders a synthetic scene (``recon synth``), runs recon's default pipeline (through the texture stage)
 on every view but one, then renders from that held-out view's true camera — taken into our frame by
@@ -8,7 +9,10 @@ the Sim(3) of our camera centres onto the true ones — both ``mesh/textured.glb
 ``texture.target_faces``, read back with trimesh) and the full-resolution vertex-coloured
 ``mesh/mesh.ply``, by ray casting. Prints PSNR and SSIM against the held-out photograph on the
 pixels where the scene's true depth is finite and both meshes are hit, the gain of the texture, the
-texture stage's wall time and peak memory, and the mesh stage's for reference.
+texture stage's wall time and peak memory, and the mesh stage's for reference. ``--workspace DIR``
+keeps the scene and the run in DIR and reuses them: only the texture stage runs again. ``--exposure``
+photographs each view the reconstruction uses as a phone would: its own exposure (a gain of 0.75–1.25)
+and vignetting (brightness falling to 70 % in the corners); the held-out view stays as rendered.
 """
 
 from __future__ import annotations
@@ -53,6 +57,8 @@ def main() -> int:
     parser.add_argument("--views", type=int, default=24)
     parser.add_argument("--held-out", type=int, default=5, help="index of the view left out")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--workspace", type=Path, help="keep the scene and the run here; rerun only the texture")
+    parser.add_argument("--exposure", action="store_true", help="vary exposure and add vignetting (see above)")
     args = parser.parse_args()
 
     import cv2
@@ -63,15 +69,28 @@ def main() -> int:
     from recon.mesh.render import psnr, render, ssim
     from recon.synthetic.scenes import write_scene
 
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        scene = write_scene(args.scene, tmp / "scene", views=args.views)
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = args.workspace or Path(scratch)
+        if not (tmp / "scene" / "scene.json").exists():
+            write_scene(args.scene, tmp / "scene", views=args.views)
+        scene = tmp / "scene"
         names = sorted(p.name for p in (scene / "images").iterdir())
         held = names[args.held_out]
-        (tmp / "images").mkdir()
+        (tmp / "images").mkdir(exist_ok=True)
+        rng = np.random.default_rng(0)
         for name in names:
-            if name != held:
+            if name == held:
+                continue
+            if args.exposure:
+                photo = cv2.imread(str(scene / "images" / name)).astype(np.float32)
+                h, w = photo.shape[:2]
+                y, x = np.mgrid[0:h, 0:w]
+                r2 = ((x + 0.5 - w / 2) ** 2 + (y + 0.5 - h / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
+                shade = rng.uniform(0.75, 1.25) * (1 - 0.3 * r2)
+                cv2.imwrite(str(tmp / "images" / name), np.clip(photo * shade[..., None], 0, 255).astype(np.uint8))
+            else:
                 shutil.copy(scene / "images" / name, tmp / "images" / name)
+        (tmp / "ws" / "mesh" / "textured.glb").unlink(missing_ok=True)  # a removed output: the stage runs again
         ws = run(tmp / "images", tmp / "ws", args.overrides)
         stages = json.loads((ws.root / "summary.json").read_text())["stages"]
         K, R, t, width, height = held_out_camera(ws, scene, held)

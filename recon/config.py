@@ -224,6 +224,8 @@ class TextureOptions:
                                min=0)
     padding: int = option(2, "image pixels kept around each chart against bleeding (px)", min=0, max=64)
     level_exposure: bool = option(True, "a gain per view and channel levelling colours across seams")
+    level_seams: bool = option(True, "close the colour steps left along the seams with corrections that fade "
+                               "into each chart")
     image_format: str = option("jpg", "atlas image format", choices=("jpg", "png"))
     jpeg_quality: int = option(90, "jpg: quality", min=1, max=100)
 

@@ -9,8 +9,10 @@ neighbours take the same view, minimised by iterated conditional modes from the 
 that share a view and an edge form a chart; each chart's bounding box in its image (grown by
 ``padding`` pixels of the real image around it, against bleeding when a viewer filters) is copied
 into an atlas, packed in shelves, as many atlases as needed. A gain per view and colour channel,
-fitted robustly to the colour differences across the seams between views, levels exposure. Faces no
-view sees keep the mesh's vertex colours, one small cell each.
+fitted robustly to the colour differences across the seams between views, levels exposure; what
+steps remain along the seams are closed by corrections per chart vertex that fade into each chart
+(local seam levelling, a sparse least-squares solve). Faces no view sees keep the mesh's vertex
+colours, one small cell each.
 
 Cameras are COLMAP's: x = K (R X + t), pixel centres at +0.5. UVs follow OBJ: origin at the bottom
 left of the atlas.
@@ -18,6 +20,7 @@ left of the atlas.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -26,10 +29,19 @@ import numpy as np
 
 @dataclass
 class TextureView:
+    """A view to texture from; its photograph is read only when needed, one view at a time."""
+
     K: np.ndarray  # 3×3, undistorted pinhole
     R: np.ndarray  # cam_from_world
     t: np.ndarray
-    image: np.ndarray  # H×W×3 uint8 RGB
+    width: int
+    height: int
+    read: Callable[[], np.ndarray]  # the photograph, H×W×3 uint8 RGB
+
+    @classmethod
+    def of(cls, K: np.ndarray, R: np.ndarray, t: np.ndarray, image: np.ndarray) -> TextureView:
+        """A view whose photograph is already in memory."""
+        return cls(K, R, t, image.shape[1], image.shape[0], lambda: image)
 
 
 @dataclass
@@ -88,9 +100,12 @@ def sample(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out.reshape(rows * side, -1)[:n]
 
 
-def face_qualities(vertices: np.ndarray, faces: np.ndarray, views: list[TextureView]) -> np.ndarray:
-    """(F, V) projected area in pixels of each face in each view where the face is visible: inside the
-    image, facing the camera and not occluded (Open3D ray casting towards the face's centroid); 0 else."""
+def face_candidates(vertices: np.ndarray, faces: np.ndarray, views: list[TextureView],
+                    candidates: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The ``candidates`` best views of each face by projected area in pixels, among the views where the
+    face is visible (inside the image, facing the camera, not occluded: Open3D ray casting towards the
+    face's centroid): (F, k) view indices (−1: none) and (F, k) areas (0: none), best first (ties: the
+    lower view index). Kept as a running top-k, so memory does not grow with the number of views."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
@@ -98,56 +113,112 @@ def face_qualities(vertices: np.ndarray, faces: np.ndarray, views: list[TextureV
     corners = vertices[faces]  # (F, 3, 3)
     centroids = corners.mean(axis=1)
     normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    quality = np.zeros((len(faces), len(views)), np.float32)
-    for k, view in enumerate(views):
-        h, w = view.image.shape[:2]
+    k = max(1, min(candidates, len(views)))
+    label = np.full((len(faces), k), -1, np.int32)
+    area = np.zeros((len(faces), k), np.float32)
+    for v, view in enumerate(views):
         centre = -view.R.T @ view.t
         uv, z = _project(view, corners.reshape(-1, 3))
         uv, z = uv.reshape(-1, 3, 2), z.reshape(-1, 3)
-        inside = np.all((z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= w) & (uv[..., 1] >= 0) & (uv[..., 1] <= h), 1)
+        inside = np.all((z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= view.width) & (uv[..., 1] >= 0)
+                        & (uv[..., 1] <= view.height), 1)
         facing = np.einsum("ij,ij->i", normals, centre - centroids) > 0
-        candidates = np.flatnonzero(inside & facing)
-        if len(candidates) == 0:
+        candidates_v = np.flatnonzero(inside & facing)
+        if len(candidates_v) == 0:
             continue
-        direction = centroids[candidates] - centre
+        direction = centroids[candidates_v] - centre
         rays = np.concatenate([np.broadcast_to(centre, direction.shape), direction], axis=1).astype(np.float32)
         hit = scene.cast_rays(o3d.core.Tensor(rays))
         first = hit["primitive_ids"].numpy().astype(np.int64)
         reach = hit["t_hit"].numpy()
-        seen = (first == candidates) | (reach >= 1 - 1e-3)
-        visible = candidates[seen]
+        visible = candidates_v[(first == candidates_v) | (reach >= 1 - 1e-3)]
         a, b, c = uv[visible, 0], uv[visible, 1], uv[visible, 2]
-        area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
-        quality[visible, k] = area
-    return quality
+        pixels = (0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+                  ).astype(np.float32)  # compared as stored
+        worst = np.argmin(area[visible], axis=1)  # the slot this view may take (views come in index order,
+        better = pixels > area[visible, worst]    # so on a tie the lower index stays)
+        rows = visible[better]
+        label[rows, worst[better]] = v
+        area[rows, worst[better]] = pixels[better]
+    order = np.lexsort((np.where(label >= 0, label, np.iinfo(np.int32).max), -area), axis=1)
+    return np.take_along_axis(label, order, axis=1), np.take_along_axis(area, order, axis=1)
 
 
-def select_views(quality: np.ndarray, neighbours: np.ndarray, smoothness: float, candidates: int = 8,
-                 iterations: int = 30) -> np.ndarray:
-    """(F,) a view per face, −1 where none sees it: minimises Σ data + smoothness · #(neighbours with
-    another view), data = 1 − quality / the face's best quality, by iterated conditional modes from the
-    best view of each face (half of the faces move per sweep, alternately, so that neighbours do not
-    swap views together)."""
-    n_faces, n_views = quality.shape
-    k = min(candidates, n_views)
-    cand = np.argsort(-quality, axis=1, kind="stable")[:, :k]
-    q = np.take_along_axis(quality, cand, axis=1)
-    best = q[:, :1]
-    seen = best[:, 0] > 0
-    data = np.where(q > 0, 1 - q / np.where(best > 0, best, 1), np.inf)
-    label = np.where(seen, cand[:, 0], -1)
+def select_views(label: np.ndarray, quality: np.ndarray, neighbours: np.ndarray, smoothness: float,
+                 iterations: int = 20) -> np.ndarray:
+    """(F,) a view per face, −1 where none sees it, from each face's candidate views ``label`` (F, k; −1:
+    none) and their ``quality`` (F, k, best first; 0: none): minimises the energy Σ data + smoothness ·
+    #(neighbours with another view), data = 1 − quality / the face's best quality, by min-sum loopy belief
+    propagation (``iterations`` rounds; a Potts MRF as in Waechter et al., who use a graph cut), then
+    iterated conditional modes from its labels down to a local minimum."""
+    data = np.where(quality > 0, 1 - quality / np.where(quality[:, :1] > 0, quality[:, :1], 1), np.inf)
+    seen = quality[:, 0] > 0
+    belief = _min_sum_beliefs(label, data, neighbours, smoothness, iterations)
+    current = np.where(seen, label[np.arange(len(label)), belief.argmin(axis=1)], -1)
+    return _icm(current, label, quality, data, neighbours, smoothness)
+
+
+def _min_sum_beliefs(label: np.ndarray, data: np.ndarray, neighbours: np.ndarray, smoothness: float,
+                     iterations: int, damping: float = 0.5) -> np.ndarray:
+    """(F, k) beliefs of min-sum belief propagation for the Potts energy of ``select_views``: the message
+    from face f to neighbour g over g's candidate slots s is min(h_f(label of s), min h_f + smoothness),
+    h_f = f's data + the messages f received from its other neighbours; messages are damped and shifted
+    to a minimum of 0."""
+    n_faces, k = label.shape
+    large = np.float32(1e3)  # in place of an infinite cost: no NaN from inf − inf
+    cost = np.where(np.isfinite(data), data, large).astype(np.float32)
+    width = neighbours.shape[1]
+    valid = neighbours >= 0
+    other = np.where(valid, neighbours, 0)
+    # back[f, j]: where f sits in the table of its j-th neighbour (only mutual entries carry messages)
+    back = np.argmax(neighbours[other] == np.arange(n_faces)[:, None, None], axis=2)
+    mutual = valid & (neighbours[other, back] == np.arange(n_faces)[:, None])
+    f_idx, j_idx = np.nonzero(mutual)
+    # same[f, j, s]: f's slot with the label of slot s of its j-th neighbour, −1: f has no such candidate
+    equal = (label[other][:, :, :, None] == label[:, None, None, :]) & (label[other][:, :, :, None] >= 0)
+    same = np.where(equal.any(axis=3), equal.argmax(axis=3), -1)
+    del equal
+    incoming = np.zeros((n_faces, width, k), np.float32)  # incoming[g, i]: from g's i-th neighbour
+    for _ in range(iterations):
+        h = (cost + incoming.sum(axis=1))[:, None, :] - incoming  # (F, width, k): f's costs without g's message
+        keep = np.where(same >= 0, np.take_along_axis(h, np.maximum(same, 0), axis=2), large)
+        out = np.minimum(keep, h.min(axis=2, keepdims=True) + smoothness)
+        out -= out.min(axis=2, keepdims=True)
+        fresh = np.zeros_like(incoming)
+        fresh[other[f_idx, j_idx], back[f_idx, j_idx]] = out[f_idx, j_idx]
+        incoming = damping * incoming + (1 - damping) * fresh
+    return cost + incoming.sum(axis=1)
+
+
+def _icm(current: np.ndarray, label: np.ndarray, quality: np.ndarray, data: np.ndarray, neighbours: np.ndarray,
+         smoothness: float, sweeps: int = 30) -> np.ndarray:
+    """Iterated conditional modes from ``current``: half of the faces move to their best label given their
+    neighbours' per sweep, alternately, so that neighbours do not swap views together."""
+    current = current.copy()
+    seen = quality[:, 0] > 0
+    choice_of = np.where(quality > 0, label, -3)  # an empty slot never agrees with a neighbour
     degree = (neighbours >= 0).sum(axis=1)
-    parity = np.arange(n_faces) % 2
-    for sweep in range(iterations):
-        around = np.where(neighbours >= 0, label[neighbours], -2)  # (F, 3)
-        agree = sum((cand == around[:, j:j + 1]).astype(np.int8) for j in range(neighbours.shape[1]))  # (F, k)
+    parity = np.arange(len(label)) % 2
+    for sweep in range(sweeps):
+        around = np.where(neighbours >= 0, current[neighbours], -2)  # (F, width)
+        agree = sum((choice_of == around[:, j:j + 1]).astype(np.int8) for j in range(neighbours.shape[1]))
         cost = data + smoothness * (degree[:, None] - agree)
-        choice = np.take_along_axis(cand, np.argmin(cost, axis=1)[:, None], axis=1)[:, 0]
-        move = seen & (parity == sweep % 2) & (choice != label)
+        choice = np.take_along_axis(label, np.argmin(cost, axis=1)[:, None], axis=1)[:, 0]
+        move = seen & (parity == sweep % 2) & (choice != current)
         if not move.any() and sweep > 0:
             break
-        label[move] = choice[move]
-    return label
+        current[move] = choice[move]
+    return current
+
+
+def view_energy(labels: np.ndarray, label: np.ndarray, quality: np.ndarray, neighbours: np.ndarray,
+                smoothness: float) -> float:
+    """The energy ``select_views`` minimises, of a labelling (F,)."""
+    seen = labels >= 0
+    slot = np.argmax(label == labels[:, None], axis=1)
+    data = 1 - quality[np.arange(len(labels)), slot] / np.where(quality[:, 0] > 0, quality[:, 0], 1)
+    f, j = np.nonzero(neighbours >= 0)
+    return float(data[seen].sum() + smoothness * np.sum(labels[f] != labels[neighbours[f, j]]) / 2)
 
 
 def _charts(labels: np.ndarray, pairs: np.ndarray) -> np.ndarray:
@@ -178,11 +249,13 @@ def exposure_gains(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, 
     shared = (faces[fa][:, :, None] == faces[fb][:, None, :]).any(axis=2)  # (E, 3): fa's corners on the edge
     midpoints = (vertices[faces[fa]] * shared[..., None]).sum(axis=1) / shared.sum(axis=1, keepdims=True)
     colour = np.zeros((2, len(midpoints), 3))
-    for side, view_ids in enumerate((va, vb)):
-        for v in np.unique(view_ids):
+    for v in np.unique(np.concatenate([va, vb])):
+        image = views[v].read()
+        for side, view_ids in enumerate((va, vb)):
             at = view_ids == v
-            uv, _ = _project(views[v], midpoints[at])
-            colour[side, at] = sample(views[v].image, uv[:, 0] - 0.5, uv[:, 1] - 0.5)
+            if at.any():
+                uv, _ = _project(views[v], midpoints[at])
+                colour[side, at] = sample(image, uv[:, 0] - 0.5, uv[:, 1] - 0.5)
     difference = np.log1p(colour[1]) - np.log1p(colour[0])  # g_a − g_b should equal this
     n_views = len(views)
     for channel in range(3):
@@ -223,14 +296,125 @@ def _pack(sizes: np.ndarray, atlas_size: int) -> tuple[np.ndarray, np.ndarray]:
     return atlas, origin
 
 
+def chart_vertex_colours(vertices: np.ndarray, faces: np.ndarray, source: np.ndarray, labels: np.ndarray,
+                         views: list[TextureView], gains: np.ndarray, blur: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """The colour (n, 3) each chart vertex has in its chart's view — the photograph blurred by ``blur`` px
+    (the colour of the surface around it, not of one misregistered pixel) times the view's gains — and
+    whether it has one (n,). ``faces`` index the chart vertices, ``source`` gives their mesh vertices,
+    ``labels`` the view of each face (−1: none)."""
+    n = len(source)
+    view_of = np.full(n, -1)
+    view_of[faces[labels >= 0].ravel()] = np.repeat(labels[labels >= 0], 3)
+    colour = np.zeros((n, 3))
+    for v in np.unique(view_of[view_of >= 0]):
+        at = np.flatnonzero(view_of == v)
+        image = cv2.GaussianBlur(views[v].read(), (0, 0), blur)
+        uv, _ = _project(views[v], vertices[source[at]])
+        colour[at] = sample(image, uv[:, 0] - 0.5, uv[:, 1] - 0.5) * gains[v]
+    return colour, view_of >= 0
+
+
+def seam_corrections(colour: np.ndarray, used: np.ndarray, faces: np.ndarray, source: np.ndarray,
+                     textured: np.ndarray, smoothness: float = 1.0, robust: float = 5.0) -> tuple[np.ndarray, dict]:
+    """(n, 3) additive colour corrections per chart vertex that close the colour steps at the seams (the
+    local seam levelling of Waechter et al.): least squares of (c_a + g_a) − (c_b + g_b) = 0 for the
+    copies a, b of a vertex in two charts, weighted down where the step exceeds ``robust`` levels (a step
+    from misregistered texture, not exposure), and, weighted by ``smoothness``, g_a − g_b = 0 along every
+    edge inside a chart (the correction fades into the chart), with a small pull towards 0. ``colour``, ``used``:
+    ``chart_vertex_colours``; ``faces`` index the chart vertices, ``source`` gives each one's mesh vertex;
+    only ``textured`` faces take part. Also returns the mean colour step across seams before and after."""
+    from scipy.sparse import coo_matrix, identity
+    from scipy.sparse.linalg import splu
+
+    n = len(source)
+    # seams: consecutive copies of one mesh vertex
+    order = np.flatnonzero(used)[np.argsort(source[used], kind="stable")]
+    same = source[order[1:]] == source[order[:-1]]
+    a, b = order[:-1][same], order[1:][same]
+    if len(a) == 0:
+        return np.zeros((n, 3)), {"seam_step_before": 0.0, "seam_step_after": 0.0}
+    edges = np.sort(faces[textured][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    edges = np.unique(edges, axis=0)
+
+    def laplacian(i, j, w):
+        rows = np.concatenate([i, j, i, j])
+        cols = np.concatenate([i, j, j, i])
+        return coo_matrix((np.concatenate([w, w, -w, -w]), (rows, cols)), shape=(n, n))
+
+    step = colour[b] - colour[a]  # g_a − g_b should equal this
+    weight = 1 / np.maximum(1, np.abs(step).max(axis=1) / robust)
+    A = (laplacian(a, b, weight) + laplacian(edges[:, 0], edges[:, 1], np.full(len(edges), smoothness))
+         + 1e-3 * identity(n)).tocsc()
+    rhs = np.zeros((n, 3))
+    np.add.at(rhs, a, weight[:, None] * step)
+    np.add.at(rhs, b, -weight[:, None] * step)
+    g = splu(A).solve(rhs)
+    g[~used] = 0
+    after = step - (g[a] - g[b])
+    return g, {"seam_step_before": round(float(np.abs(step).mean()), 2),
+               "seam_step_after": round(float(np.abs(after).mean()), 2)}
+
+
+def apply_corrections(atlases: list[np.ndarray], pixel: np.ndarray, face_page: np.ndarray, faces: np.ndarray,
+                      textured: np.ndarray, g: np.ndarray, reach: float = 1.5) -> None:
+    """Add to each atlas pixel the correction ``g`` (per chart vertex) interpolated over the face it lies
+    in (barycentric); pixels up to ``reach`` px outside every face (the charts' padding) take a nearby
+    face's extrapolation, so that filtering does not bleed uncorrected colour. Faces are rasterised in
+    batches of equal square boxes (4, 8, 16 … px)."""
+    f_all = np.flatnonzero(textured)
+    for p in np.unique(face_page[f_all]):
+        f_ids = f_all[face_page[f_all] == p]
+        h, w = atlases[p].shape[:2]
+        correction = np.zeros((h, w, 3), np.int16)
+        inside = np.zeros((h, w), bool)  # a pixel some face covers: no padding value may replace it
+        v = pixel[f_ids].astype(np.float32)  # (F, 3, 2)
+        e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        ok = np.abs(det) > 1e-6
+        f_ids, v, e1, e2, det = f_ids[ok], v[ok], e1[ok], e2[ok], det[ok]
+        lengths = np.stack([np.linalg.norm(v[:, 2] - v[:, 1], axis=1), np.linalg.norm(e2, axis=1),
+                            np.linalg.norm(e1, axis=1)], axis=1)
+        heights = np.abs(det)[:, None] / np.maximum(lengths, 1e-6)  # of each corner over its opposite edge
+        lo = np.floor(v.min(axis=1) - reach).astype(np.int64)
+        size = (np.ceil(v.max(axis=1) + reach).astype(np.int64) - lo).max(axis=1)
+        tier = np.maximum(4, 2 ** np.ceil(np.log2(np.maximum(size, 1))).astype(np.int64))
+        values = g[faces[f_ids]].astype(np.float32)  # (F, 3 corners, 3 channels)
+        for side in np.unique(tier):
+            in_tier = np.flatnonzero(tier == side)
+            gy, gx = (a.ravel() for a in np.mgrid[0:side, 0:side])
+            for chunk in np.array_split(in_tier, max(1, -(-len(in_tier) * side * side // 1_000_000))):
+                x = lo[chunk, 0, None] + gx[None]  # (C, side²)
+                y = lo[chunk, 1, None] + gy[None]
+                dx = x + np.float32(0.5) - v[chunk, 0, 0, None]
+                dy = y + np.float32(0.5) - v[chunk, 0, 1, None]
+                beta = (dx * e2[chunk, 1, None] - dy * e2[chunk, 0, None]) / det[chunk, None]
+                gamma = (dy * e1[chunk, 0, None] - dx * e1[chunk, 1, None]) / det[chunk, None]
+                alpha = 1 - beta - gamma
+                # how far outside the face, px (0 inside): the largest of the three edges' distances
+                out = np.maximum(np.maximum(-alpha * heights[chunk, 0, None], -beta * heights[chunk, 1, None]),
+                                 -gamma * heights[chunk, 2, None])
+                near = (out <= reach) & (x >= 0) & (x < w) & (y >= 0) & (y < h)
+                c, k = np.nonzero(near)
+                yy, xx, own = y[c, k], x[c, k], out[c, k] <= 0
+                write = np.flatnonzero(own | ~inside[yy, xx])
+                write = write[np.argsort(own[write], kind="stable")]  # a face's own pixels written last win
+                c, k, yy, xx, own = c[write], k[write], yy[write], xx[write], own[write]
+                value = (alpha[c, k, None] * values[chunk[c], 0] + beta[c, k, None] * values[chunk[c], 1]
+                         + gamma[c, k, None] * values[chunk[c], 2])
+                correction[yy, xx] = np.clip(np.round(value), -255, 255).astype(np.int16)
+                inside[yy[own], xx[own]] = True
+        atlases[p][:] = np.clip(atlases[p].astype(np.int16) + correction, 0, 255).astype(np.uint8)
+
+
 def texture_mesh(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None,
                  views: list[TextureView], atlas_size: int = 4096, smoothness: float = 0.3,
-                 padding: int = 2, level_exposure: bool = True) -> TexturedMesh:
+                 padding: int = 2, level_exposure: bool = True, level_seams: bool = True) -> TexturedMesh:
     """The textured mesh of ``vertices``/``faces`` (world frame) seen by ``views``."""
     vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
     pairs = face_adjacency(faces)
-    quality = face_qualities(vertices, faces, views)
-    labels = select_views(quality, _neighbour_table(pairs, len(faces)), smoothness)
+    candidates, quality = face_candidates(vertices, faces, views)
+    neighbours = _neighbour_table(pairs, len(faces))
+    labels = select_views(candidates, quality, neighbours, smoothness)
     chart = _charts(labels, pairs)
     gains = exposure_gains(vertices, faces, labels, pairs, views) if level_exposure else np.ones((len(views), 3))
 
@@ -252,7 +436,7 @@ def texture_mesh(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndar
     box = np.zeros((n_charts, 4), np.int64)  # x0, y0, x1, y1
     cell = 2  # an untextured face: a cell of its mean vertex colour
     for c in np.flatnonzero(chart_view >= 0):
-        h, w = views[chart_view[c]].image.shape[:2]
+        h, w = views[chart_view[c]].height, views[chart_view[c]].width
         box[c] = (max(0, int(np.floor(lo[c, 0])) - padding), max(0, int(np.floor(lo[c, 1])) - padding),
                   min(w, int(np.ceil(hi[c, 0])) + padding), min(h, int(np.ceil(hi[c, 1])) + padding))
     sizes = np.where(chart_view[:, None] >= 0, box[:, 2:] - box[:, :2], cell)
@@ -263,12 +447,13 @@ def texture_mesh(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndar
     heights = [int((origin[page == p, 1] + sizes[page == p, 1]).max()) for p in range(n_pages)]
     atlases = [np.zeros((atlas_size if p < n_pages - 1 else _round_up(heights[p]), atlas_size, 3), np.uint8)
                for p in range(n_pages)]
-    for c in np.flatnonzero(chart_view >= 0):
-        v = chart_view[c]
-        x0, y0, x1, y1 = box[c]
-        patch = views[v].image[y0:y1, x0:x1].astype(np.float32) * gains[v]
-        ax, ay = origin[c]
-        atlases[page[c]][ay:ay + y1 - y0, ax:ax + x1 - x0] = np.clip(patch + 0.5, 0, 255).astype(np.uint8)
+    for v in np.unique(chart_view[chart_view >= 0]):  # each photograph read once
+        image = views[v].read()
+        for c in np.flatnonzero(chart_view == v):
+            x0, y0, x1, y1 = box[c]
+            patch = image[y0:y1, x0:x1].astype(np.float32) * gains[v]
+            ax, ay = origin[c]
+            atlases[page[c]][ay:ay + y1 - y0, ax:ax + x1 - x0] = np.clip(patch + 0.5, 0, 255).astype(np.uint8)
     colors = np.full((len(vertices), 3), 128, np.uint8) if vertex_colors is None else vertex_colors[:, :3]
     for f in np.flatnonzero(~textured):
         ax, ay = origin[chart[f]]
@@ -289,7 +474,13 @@ def texture_mesh(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndar
     new_uv = np.zeros((len(unique), 2))
     new_uv[new_faces.ravel()] = uv.reshape(-1, 2)
     new_vertices = vertices[unique % len(vertices)]
-    stats = {"faces": len(faces), "views_used": int(len(np.unique(labels[textured]))),
+    seams = {}
+    if level_seams:
+        colour, used = chart_vertex_colours(vertices, new_faces, unique % len(vertices), labels, views, gains)
+        g, seams = seam_corrections(colour, used, new_faces, unique % len(vertices), textured)
+        apply_corrections(atlases, pixel, face_page, new_faces, textured, g)
+    stats = {**seams, "view_energy": round(view_energy(labels, candidates, quality, neighbours, smoothness), 1),
+             "faces": len(faces), "views_used": int(len(np.unique(labels[textured]))),
              "untextured_faces": int(untextured.sum()), "charts": int(len(np.unique(chart[textured]))),
              "atlases": n_pages, "seam_edges": int(np.sum(labels[pairs[:, 0]] != labels[pairs[:, 1]])),
              "gain_range": [round(float(gains.min()), 3), round(float(gains.max()), 3)]}

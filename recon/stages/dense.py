@@ -109,7 +109,8 @@ def _part_of(ws) -> dict[str, int]:
 
 
 def run(ctx) -> dict:
-    from recon.mvs.views import scene_planes, select_sources, slanted_planes
+    from recon.geometry.planes import scene_planes
+    from recon.mvs.views import select_sources, slanted_planes
 
     ws, opts = ctx.workspace, ctx.options.dense
     image_dir = ws.dense_images_dir
@@ -122,7 +123,8 @@ def run(ctx) -> dict:
     records, jobs = [], []
     for m, views, points in models:
         select_sources(views, points, opts.num_sources)
-        planes = scene_planes(points) if opts.slanted_planes and opts.method == "planesweep" else []
+        use_planes = opts.slanted_planes and opts.method == "planesweep"
+        planes = scene_planes(np.stack(list(points.values()))) if use_planes and points else []
         for v in views:
             part = f"{m}.{cluster[v.name]}" if m == 0 and v.name in cluster else f"{m}"
             records.append({

@@ -182,20 +182,30 @@ def _export_image(source: Path, target: Path) -> Path:
 
 def output_frame(ws, vertices: np.ndarray, up: str) -> tuple[np.ndarray, dict]:
     """The 4×4 transform X_file = T X_sfm of the GLB and OBJ files, and its record: ``up`` (auto: the
-    registered cameras' up, ``geometry.camera_up``) becomes +Y, the first camera (by name) looks along
+    ground's normal where the sparse points have a ground under the cameras, ``geometry.ground_up``, else
+    the registered cameras' up, ``geometry.camera_up``) becomes +Y, the first camera (by name) looks along
     −Z, and the median of the mesh's vertices is the origin; ``none`` keeps the SfM frame."""
     from recon.config import UP_AXES
     from recon.eval.poses import poses_of
-    from recon.geometry import camera_up, y_up_frame
+    from recon.geometry import camera_up, ground_up, y_up_frame
 
     if up == "none":
         return np.eye(4), {"up": up}
-    poses = poses_of(_model(ws))
+    rec = _model(ws)
+    poses = poses_of(rec)
     names = sorted(poses)
     rotations = [poses[name][0] for name in names]
-    direction = camera_up(rotations) if up == "auto" else np.array(UP_AXES[up], float)
+    source = "axis"
+    if up == "auto":
+        direction, source = camera_up(rotations), "cameras"
+        centres = np.array([-R.T @ t for R, t in (poses[name] for name in names)])
+        ground = ground_up(np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3), centres, direction)
+        if ground is not None:
+            direction, source = ground, "ground plane"
+    else:
+        direction = np.array(UP_AXES[up], float)
     T = y_up_frame(direction, rotations[0][2], np.median(np.asarray(vertices), axis=0))
-    return T, {"up": up, "up_sfm": direction.tolist(), "facing": names[0]}
+    return T, {"up": up, "up_sfm": direction.tolist(), "up_from": source, "facing": names[0]}
 
 
 def _write_oriented(mesh, target: Path, T: np.ndarray) -> None:

@@ -5,6 +5,7 @@ files (``mesh/transform.json``, from the export stage): ``mesh/textured.glb`` (a
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -27,7 +28,8 @@ def clear(ws) -> None:
 
 
 def load_texture_views(ws) -> list[TextureView]:
-    """The undistorted views of model 0 (the mesh's frame) with their images, from ``dense/views.json``."""
+    """The undistorted views of model 0 (the mesh's frame), from ``dense/views.json``; each reads its
+    image when texturing needs it."""
     record = read_json(ws.views_path)
     if record is None:
         raise ReconError(f"{ws.views_path}: missing; run the dense stage first")
@@ -36,13 +38,20 @@ def load_texture_views(ws) -> list[TextureView]:
         if str(v.get("part", "0")).split(".")[0] != "0":
             continue
         path = ws.dense_images_dir / f"{Path(v['name']).stem}.png"
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ReconError(f"{path}: cannot be read")
-        views.append(TextureView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), bgr[..., ::-1].copy()))
+        if not path.is_file():
+            raise ReconError(f"{path}: missing; run the dense stage again")
+        views.append(TextureView(np.array(v["K"]), np.array(v["R"]), np.array(v["t"]), int(v["width"]),
+                                 int(v["height"]), partial(_read_rgb, path)))
     if not views:
         raise ReconError(f"{ws.views_path}: no view of model 0 to texture from")
     return views
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ReconError(f"{path}: cannot be read")
+    return bgr[..., ::-1].copy()
 
 
 def run(ctx) -> dict:
@@ -55,7 +64,7 @@ def run(ctx) -> dict:
     vertices, faces, colors = decimate(np.asarray(mesh.vertices), np.asarray(mesh.faces), colors, opts.target_faces)
     with ctx.progress(1, "texture") as bar:
         textured = texture_mesh(vertices, faces, colors, load_texture_views(ws), opts.atlas_size, opts.smoothness,
-                                opts.padding, opts.level_exposure)
+                                opts.padding, opts.level_exposure, opts.level_seams)
         bar.update()
     record = read_json(ws.transform_path)
     T = np.array(record["T"]) if record else np.eye(4)

@@ -47,7 +47,7 @@ def plane():
     views = []
     for centre, gain in (((-0.3, 0.0, 1.2), 1.0), ((0.3, 0.0, 1.2), 1.3)):  # the second one brighter
         R, t = look_down(centre)
-        views.append(TextureView(K, R, t, photograph(K, R, t, 640, 480, gain)))
+        views.append(TextureView.of(K, R, t, photograph(K, R, t, 640, 480, gain)))
     colors = checker(vertices[:, 0], vertices[:, 1])
     return vertices, faces, colors, views, K
 
@@ -55,16 +55,35 @@ def plane():
 def test_face_adjacency_and_the_smoothness_of_the_view_selection():
     faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4], [3, 5, 4]])
     assert sorted(map(tuple, np.sort(face_adjacency(faces), axis=1))) == [(0, 1), (1, 2), (2, 3)]
-    # a strip where views 0 and 1 alternate as the best by a little: smoothness leaves one seam at most
-    # (iterated conditional modes stops in a local minimum: here a single seam before the last face,
-    # which only view 0 sees)
-    quality = np.array([[1.0, 0.9], [0.9, 1.0], [1.0, 0.9], [0.9, 1.0], [1.0, 0.0]])
+    # a strip where views 0 and 1 alternate as the best by a little, and only view 0 sees the last face:
+    # with smoothness the optimum is view 0 everywhere (energy 0.2), which belief propagation finds;
+    # iterated conditional modes alone stopped in a local minimum with a seam before the last face
+    label = np.array([[0, 1], [1, 0], [0, 1], [1, 0], [0, -1]])  # each face's candidates, best first
+    quality = np.array([[1.0, 0.9], [1.0, 0.9], [1.0, 0.9], [1.0, 0.9], [1.0, 0.0]])
     neighbours = np.array([[1, -1, -1], [0, 2, -1], [1, 3, -1], [2, 4, -1], [3, -1, -1]])
-    assert list(select_views(quality, neighbours, smoothness=0.0)) == [0, 1, 0, 1, 0]
-    smooth = select_views(quality, neighbours, smoothness=0.5)
-    assert np.count_nonzero(np.diff(smooth)) <= 1 and smooth[-1] == 0
-    unseen = np.array([[0.0, 0.0], [1.0, 0.5]])
-    assert list(select_views(unseen, np.array([[1, -1, -1], [0, -1, -1]]), 0.5)) == [-1, 0]
+    assert list(select_views(label, quality, neighbours, smoothness=0.0)) == [0, 1, 0, 1, 0]
+    assert list(select_views(label, quality, neighbours, smoothness=0.5)) == [0, 0, 0, 0, 0]
+    unseen_label, unseen = np.array([[-1, -1], [0, 1]]), np.array([[0.0, 0.0], [1.0, 0.5]])
+    assert list(select_views(unseen_label, unseen, np.array([[1, -1, -1], [0, -1, -1]]), 0.5)) == [-1, 0]
+
+
+def test_face_candidates_keep_the_best_views_by_projected_area(plane):
+    """The running top-2 is the first two of all four views ranked (by projected area, ties to the lower
+    index: view 3 is view 0 again), and the nearer copy of view 0 ranks above view 0 wherever both see a
+    face."""
+    from recon.mesh.texture import face_candidates
+
+    vertices, faces, _, views, _ = plane
+    nearer = TextureView.of(views[0].K, views[0].R, views[0].t * 0.8, np.zeros((480, 640, 3), np.uint8))
+    four = [views[0], views[1], nearer, views[0]]
+    label, area = face_candidates(vertices, faces, four, candidates=2)
+    all_label, all_area = face_candidates(vertices, faces, four, candidates=4)
+    assert np.array_equal(label, all_label[:, :2]) and np.array_equal(area, all_area[:, :2])
+    assert np.all(np.diff(all_area, axis=1) <= 0)
+    assert np.all(all_label[all_area[:, 0] == all_area[:, 1], 1] != 0)  # a tie keeps index order
+    both = (all_label == 2).any(axis=1) & (all_label == 0).any(axis=1)
+    assert both.mean() > 0.3
+    assert np.all(np.argmax(all_label[both] == 2, axis=1) < np.argmax(all_label[both] == 0, axis=1))
 
 
 def test_the_texture_reproduces_the_pattern_from_a_new_view(plane):

@@ -313,9 +313,9 @@ def test_dense_resumes_per_view(dense_run, tmp_path):
 
 
 def test_glb_and_obj_are_y_up_with_normals_and_the_fused_cloud_has_no_zero_normal(dense_run):
-    """The scene is z up and its cameras upright: the files' +Y, taken into the scene's frame (the Sim(3)
-    of our cameras onto the true ones), is within 10 degrees of +z; the GLB holds mesh.ply moved by
-    mesh/transform.json, with normals."""
+    """The scene is z up, on a textured ground: the files' +Y is the ground's normal, and, taken into the
+    scene's frame (the Sim(3) of our cameras onto the true ones), within 1 degree of +z (the cameras' up
+    alone: within 10); the GLB holds mesh.ply moved by mesh/transform.json, with normals."""
     import struct
 
     from recon.eval.poses import align_centres, read_colmap_poses, read_gt_poses
@@ -323,10 +323,11 @@ def test_glb_and_obj_are_y_up_with_normals_and_the_fused_cloud_has_no_zero_norma
     scene, ws = dense_run
     record = json.loads((ws.root / "mesh" / "transform.json").read_text())
     T = np.array(record["T"])
-    assert record["up"] == "auto" and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
+    assert record["up"] == "auto" and record["up_from"] == "ground plane"
+    assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
     _, R, _ = align_centres(read_colmap_poses(ws.root / "sparse" / "0"), read_gt_poses(scene / "gt" / "sparse"))
     up_in_scene = R @ (T[:3, :3].T @ [0.0, 1.0, 0.0])
-    assert np.degrees(np.arccos(np.clip(up_in_scene[2], -1, 1))) < 10
+    assert np.degrees(np.arccos(np.clip(up_in_scene[2], -1, 1))) < 1  # measured 0.04
     source = read_mesh(ws.root / "mesh" / "mesh.ply")
     glb = read_mesh(ws.root / "mesh" / "mesh.glb")
     assert np.allclose(np.asarray(glb.vertices), source.vertices @ T[:3, :3].T + T[:3, 3], atol=1e-4)
@@ -401,7 +402,7 @@ def test_glb_passes_the_khronos_validator(dense_run, tmp_path_factory):
 def test_scene_planes_find_a_noisy_ground_and_no_copy_of_a_plane():
     """Like the building's true-camera sparse model: a façade with most points, a side wall, and a
     ground with 6 % of the points triangulated poorly in height (σ 4 cm: about half within the band)."""
-    from recon.mvs.views import scene_planes
+    from recon.geometry.planes import scene_planes
 
     rng = np.random.default_rng(0)
     u = lambda n, lo, hi: rng.uniform(lo, hi, n)  # noqa: E731
@@ -410,7 +411,7 @@ def test_scene_planes_find_a_noisy_ground_and_no_copy_of_a_plane():
     ground = np.c_[u(200, -4, 3), u(200, -5, 0.8), np.abs(rng.normal(0, 0.04, 200))]
     clutter = np.c_[u(300, -4, 3), u(300, -5, 1), u(300, 0, 4)]
     X = np.concatenate([facade, side, ground, clutter])
-    planes = scene_planes(dict(enumerate(X)))
+    planes = scene_planes(X)
     normals = np.array([n for n, _ in planes])
     assert any(abs(n[2]) > 0.99 for n in normals), planes  # the ground
     assert any(abs(n[1]) > 0.99 for n in normals) and any(abs(n[0]) > 0.99 for n in normals), planes
@@ -422,8 +423,9 @@ def test_a_grazing_ground_is_swept_by_its_own_plane_family(synthetic_scene):
     """The building's ground, seen at 88° from the optical axis: fronto-parallel windows warp too
     much across views (measured 82–85 % of its pixels within 1 %); the plane family found from the
     scene's points (the ground) brings it to 95–97 %."""
+    from recon.geometry.planes import scene_planes
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
-    from recon.mvs.views import DenseView, scene_planes, slanted_planes
+    from recon.mvs.views import DenseView, slanted_planes
     from recon.synthetic.scenes import load_views
 
     scene = synthetic_scene("building", 5)
@@ -442,7 +444,7 @@ def test_a_grazing_ground_is_swept_by_its_own_plane_family(synthetic_scene):
     z = (X @ ref.R.T + ref.t)[:, 2]
     points = {i: x for i, x in enumerate(X) if z[i] > 0}
     view = DenseView(ref.name, ref.K, ref.R, ref.t, gt.shape[1], gt.shape[0], np.array(sorted(points)))
-    planes = scene_planes(points)
+    planes = scene_planes(np.stack(list(points.values())))
     families = slanted_planes(view, planes, points)
     assert families, planes
     normal = families[0][0]
