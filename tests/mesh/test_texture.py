@@ -106,6 +106,40 @@ def test_the_texture_reproduces_the_pattern_from_a_new_view(plane):
     assert gains[1] / gains[0] == pytest.approx(1.3, rel=0.08)
 
 
+def test_photographs_are_read_on_demand_a_few_times_each_and_seams_are_levelled(plane):
+    """The views' photographs are read when texturing needs them — at most three times each (exposure
+    gains, seam colours, atlas), never all held for the stage — and seam levelling closes the colour step
+    between the plane's two views (one 30 % brighter, vignetted towards its right edge), measured in the
+    atlases: the colours of each vertex's two copies."""
+    from recon.mesh.texture import sample
+
+    vertices, faces, colors, views, K = plane
+    reads = [0] * len(views)
+    y, x = np.mgrid[0:480, 0:640]
+    shade = 1 - 0.35 * np.clip((x - 320) / 320, 0, 1) ** 2
+
+    def reader(k):
+        def read():
+            reads[k] += 1
+            image = views[k].read()
+            return np.clip(image * shade[..., None], 0, 255).astype(np.uint8) if k == 1 else image
+        return read
+
+    def seam_step(textured) -> float:
+        atlas = textured.atlases[0]
+        h, w = atlas.shape[:2]
+        colour = sample(atlas, textured.uv[:, 0] * w - 0.5, (1 - textured.uv[:, 1]) * h - 0.5).astype(float)
+        order = np.argsort(textured.source_vertex, kind="stable")
+        same = textured.source_vertex[order[1:]] == textured.source_vertex[order[:-1]]
+        return float(np.abs(colour[order[1:][same]] - colour[order[:-1][same]]).mean())
+
+    counted = [TextureView(v.K, v.R, v.t, v.width, v.height, reader(k)) for k, v in enumerate(views)]
+    levelled = texture_mesh(vertices, faces, colors, counted, atlas_size=1024, smoothness=0.0)
+    assert 1 <= max(reads) <= 3
+    plain = texture_mesh(vertices, faces, colors, counted, atlas_size=1024, smoothness=0.0, level_seams=False)
+    assert seam_step(levelled) < 0.7 * seam_step(plain)  # measured 1.95 against 3.22 levels
+
+
 def test_textured_files_read_back_in_trimesh(plane, tmp_path):
     import cv2
     import trimesh
