@@ -110,21 +110,17 @@ def camera_up(rotations: list[np.ndarray]) -> np.ndarray:
 def ground_up(points: np.ndarray, centres: np.ndarray, up: np.ndarray, max_angle: float = 25.0,
               min_share: float = 0.15) -> np.ndarray | None:
     """The normal of the ground, signed towards the cameras: the most supported of the dominant planes
-    of the sparse ``points`` (N×3, ``planes.scene_planes``) that holds at least ``min_share`` of them, lies
-    within ``max_angle`` degrees of the cameras' ``up`` (``camera_up``) and has the cameras' ``centres``
-    above it; None where there is no such plane (an object on a black background, a façade alone)."""
+    of the sparse ``points`` (N×3, ``planes.scene_planes``, each holding at least ``min_share`` of them)
+    that lies within ``max_angle`` degrees of the cameras' ``up`` (``camera_up``) and has the cameras'
+    ``centres`` above it; None where there is no such plane (an object on a black background, a façade
+    alone)."""
     from recon.geometry.planes import scene_planes
 
-    points = np.asarray(points, float)
-    if len(points) < 50:
-        return None
-    threshold = 0.003 * float(np.linalg.norm(np.percentile(points, 99, 0) - np.percentile(points, 1, 0)))
-    for normal, offset in scene_planes(points, min_share=min_share):
+    for normal, offset in scene_planes(np.asarray(points, float), min_share=min_share):
         sign = 1.0 if normal @ up >= 0 else -1.0
         normal, offset = sign * normal, sign * offset
         tilt = np.degrees(np.arccos(np.clip(normal @ up, -1, 1)))
-        share = float(np.mean(np.abs(points @ normal - offset) < threshold))
-        if tilt <= max_angle and share >= min_share and np.median(centres @ normal - offset) > 0:
+        if tilt <= max_angle and np.median(centres @ normal - offset) > 0:
             return normal
     return None
 

@@ -8,9 +8,9 @@ import numpy as np
 def scene_planes(points: np.ndarray, max_planes: int = 4, min_share: float = 0.03,
                  seed: int = 0) -> list[tuple[np.ndarray, float]]:
     """Up to ``max_planes`` planes (unit normal n, offset c: nᵀX = c, world frame), most supported first,
-    that many of the sparse ``points`` (N×3) lie on — the ground, façades — by sequential RANSAC over point triples: inliers within 0.3 %
-    of the scene's extent (1st–99th percentile box), each plane holding at least ``min_share`` of the
-    points. A ground seen at a grazing angle is triangulated poorly in height: on the synthetic
+    that many of the sparse ``points`` (N×3) lie on — the ground, façades — by sequential RANSAC over
+    point triples: inliers within 0.3 % of the scene's extent (1st–99th percentile box), each plane
+    holding at least ``min_share`` of the points. A ground seen at a grazing angle is triangulated poorly in height: on the synthetic
     building it holds 6 % of the sparse points (true cameras) but only 4 % within the band."""
     if len(points) < 50:
         return []

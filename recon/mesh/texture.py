@@ -2,10 +2,11 @@
 texture atlas made of the chosen image patches, and exposure levelling between views.
 
 As in Waechter et al. 2014 ("Let there be color!", the method of MVS-Texturing and OpenMVS): each face
-takes one view. Its data cost prefers the view where it covers most pixels (near, frontal, sharp),
-among the views that see it (in the image, facing the camera, not occluded: a ray from the camera
+takes one view. Its data cost prefers the view where it covers most pixels (near and frontal), among
+its 8 best views that see it (in the image, facing the camera, not occluded: a ray from the camera
 centre reaches the face first); a Potts term over edge-adjacent faces (weight ``smoothness``) makes
-neighbours take the same view, minimised by iterated conditional modes from the best views. Faces
+neighbours take the same view, minimised by loopy belief propagation and then iterated conditional
+modes. Photographs are read when a pass needs them (``TextureView.read``), one at a time. Faces
 that share a view and an edge form a chart; each chart's bounding box in its image (grown by
 ``padding`` pixels of the real image around it, against bleeding when a viewer filters) is copied
 into an atlas, packed in shelves, as many atlases as needed. A gain per view and colour channel,

@@ -23,9 +23,11 @@ class _Html(str):
     """A table cell that is already HTML (not escaped)."""
 
 
-def _img(data: bytes, alt: str, width: int | None = None, mime: str = "image/png") -> str:
+def _img(data: bytes, alt: str, width: int | None = None, mime: str = "image/png", css_class: str = "") -> str:
     size = f' width="{width}"' if width else ""
-    return f'<img alt="{html.escape(alt)}"{size} src="data:{mime};base64,{base64.b64encode(data).decode()}">'
+    kind = f' class="{css_class}"' if css_class else ""
+    return (f'<img alt="{html.escape(alt)}"{size}{kind} '
+            f'src="data:{mime};base64,{base64.b64encode(data).decode()}">')
 
 
 def _table(header: list[str], rows: list[list]) -> str:
@@ -140,6 +142,12 @@ def _cameras(rec) -> list:
     return out
 
 
+def _scene_up(ws) -> np.ndarray | None:
+    """The SfM direction the GLB and OBJ files have up (``mesh/transform.json``), if exported."""
+    record = read_json(ws.transform_path)
+    return np.array(record["up_sfm"]) if record and "up_sfm" in record else None
+
+
 def _sparse(ws, summary) -> tuple[str, object]:
     import pycolmap
 
@@ -161,7 +169,8 @@ def _sparse(ws, summary) -> tuple[str, object]:
     unregistered = summary.get("stages", {}).get("sfm", {}).get("counts", {}).get("unregistered", {})
     if unregistered:
         body += "<p>Not registered:</p>" + _table(["image", "reason"], [[k, v] for k, v in unregistered.items()])
-    body += "".join(_img(png, "sparse model render") for png in render(pts, cols, cameras=_cameras(rec)))
+    renders = render(pts, cols, cameras=_cameras(rec), up=_scene_up(ws))
+    body += "".join(_img(png, "sparse model render") for png in renders)
     body += _img(figure_png(lambda ax: (ax.hist(errors, bins=40, color="#4472c4"), ax.set_xlabel("reprojection error (px)"),
                                         ax.set_ylabel("points"))), "reprojection error histogram", 480)
     body += _img(figure_png(lambda ax: (ax.hist(tracks, bins=range(2, max(tracks, default=2) + 2), color="#70ad47"),
@@ -241,7 +250,7 @@ def _dense_and_mesh(ws, rec) -> tuple[str, str, tuple]:
         pick = np.random.default_rng(0).choice(len(cloud), min(len(cloud), 60_000), replace=False)
         dense = (f"<p>{len(cloud)} fused points.</p>"
                  + "".join(_img(p, "fused cloud render") for p in render(cloud.points[pick], cloud.colors[pick],
-                                                                             cameras=cams)))
+                                                                        cameras=cams, up=_scene_up(ws))))
         viewer = (cloud.points[pick], cloud.colors[pick])
     else:
         dense = "<p>No fused cloud.</p>"
@@ -251,7 +260,7 @@ def _dense_and_mesh(ws, rec) -> tuple[str, str, tuple]:
 
         mesh = read_mesh(mesh_path)
         text = f"<p>{len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight: {mesh.is_watertight}.</p>"
-        meshes = text + "".join(_img(p, "mesh render") for p in render(mesh=mesh, cameras=cams))
+        meshes = text + "".join(_img(p, "mesh render") for p in render(mesh=mesh, cameras=cams, up=_scene_up(ws)))
     else:
         meshes = "<p>No mesh.</p>"
     if viewer is None and rec is not None and rec.num_points3D():
@@ -350,11 +359,11 @@ def _viewer(ws, rec, data) -> str:
         xyz = unit(vertices)
         lo, hi = xyz.min(axis=0), xyz.max(axis=0)
         quantised = np.round((xyz - lo) / np.maximum(hi - lo, 1e-9) * 65535).astype("<u2")
-        attributes += (f' data-mesh-xyz="{b64(quantised)}" data-mesh-box="{html.escape(json.dumps([*map(float, lo), *map(float, hi)]))}"'
+        box = html.escape(json.dumps([*map(float, lo), *map(float, hi)]))
+        attributes += (f' data-mesh-xyz="{b64(quantised)}" data-mesh-box="{box}"'
                        f' data-mesh-uv="{b64(np.round(np.clip(uv, 0, 1) * 65535).astype("<u2"))}"'
                        f' data-mesh-index="{b64(faces)}" data-mesh-chunks="{html.escape(json.dumps(chunks))}"')
-        atlases = "".join(_img(j, "texture atlas", mime="image/jpeg").replace("<img ", '<img class="viewer-atlas" ', 1)
-                          for j in jpegs)
+        atlases = "".join(_img(j, "texture atlas", mime="image/jpeg", css_class="viewer-atlas") for j in jpegs)
         what = f"the textured mesh, {len(faces)} faces (without WebGL2: {len(points)} points)"
     script = (Path(__file__).with_name("viewer.js")).read_text()
     return (f'<p>Drag to orbit, scroll to zoom: {what}, cameras in red, Y up.</p>'

@@ -27,7 +27,7 @@ def show(ws, what: str | None = None, screenshot: Path | None = None) -> str:
 
     from recon.geometry import camera_up
     from recon.io.ply import read_mesh, read_point_cloud
-    from recon.report import _cameras
+    from recon.report import _cameras, _scene_up
     from recon.report.render import aim, frustums, object_core, outline, view_frames
 
     what = _what(ws, what)
@@ -57,8 +57,10 @@ def show(ws, what: str | None = None, screenshot: Path | None = None) -> str:
     lines = frustums(cameras, 0.05 * extent)
     if lines is not None:
         p.add_mesh(lines, color="red")
-    # framed on the object, the scene's up (the cameras') up on screen, from the cameras' side
-    up = camera_up([R for R, *_ in cameras]) if cameras else np.array([0.0, 0.0, 1.0])
+    # framed on the object, the scene's up (the files', else the cameras') up on screen, from the cameras' side
+    up = _scene_up(ws)
+    if up is None:
+        up = camera_up([R for R, *_ in cameras]) if cameras else np.array([0.0, 0.0, 1.0])
     centres = np.array([-R.T @ t for R, t, *_ in cameras]).reshape(-1, 3)
     (direction, screen_up), = view_frames(core, up, centres, [(-30, 30)])
     focal, (w_o, h_o) = outline(core, direction, screen_up)

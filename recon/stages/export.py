@@ -99,16 +99,18 @@ def _nerfstudio(ws, rec, out: Path, max_size: int) -> list[Path]:
         frame = {"file_path": f"images/{stem}.png", "K": v.K, "R": v.R, "t": v.t, "width": v.width,
                  "height": v.height, "colmap_im_id": ids[v.name]}
         image = cv2.imread(str(out / frame["file_path"]), cv2.IMREAD_COLOR)
+        written.append(out / frame["file_path"])
         for factor in ns.DOWNSCALES:
-            write_png(out / f"images_{factor}" / f"{stem}.png", ns.downscale(image, factor))
-        written += [out / frame["file_path"]] + [out / f"images_{f}" / f"{stem}.png" for f in ns.DOWNSCALES]
+            written.append(out / f"images_{factor}" / f"{stem}.png")
+            write_png(written[-1], ns.downscale(image, factor))
         if v.name in dense:
             depth = _depth_at(ws, dense[v.name], v.K, v.width, v.height)
             frame["depth_file_path"] = f"depths/{stem}{suffix}"
-            ns.write_depth(out / frame["depth_file_path"], depth)
+            written.append(out / frame["depth_file_path"])
+            ns.write_depth(written[-1], depth)
             for factor in ns.DOWNSCALES:
-                ns.write_depth(out / f"depths_{factor}" / f"{stem}{suffix}", ns.downscale_depth(depth, factor))
-            written += [out / frame["depth_file_path"]] + [out / f"depths_{f}" / f"{stem}{suffix}" for f in ns.DOWNSCALES]
+                written.append(out / f"depths_{factor}" / f"{stem}{suffix}")
+                ns.write_depth(written[-1], ns.downscale_depth(depth, factor))
         frames.append(frame)
     _write_sparse_points(rec, out / "sparse_pc.ply")
     ns.write_transforms(out / "transforms.json", frames, "sparse_pc.ply")
