@@ -8,16 +8,22 @@ from recon.io.ply import PointCloud
 
 
 def voxel_down(cloud: PointCloud, voxel: float) -> PointCloud:
-    """One point per voxel: mean position, colour and normal; scalars averaged (integer ones rounded)."""
-    keys = np.floor(cloud.points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    """One point per voxel, in the order of the voxels' (x, y, z) indices: mean position, colour and
+    normal; scalars averaged (integer ones rounded)."""
+    cells = np.floor(cloud.points / voxel).astype(np.int64)
+    cells -= cells.min(axis=0)
+    span = cells.max(axis=0) + 1
+    if np.prod(span.astype(float)) < 2.0**62:  # one integer per voxel, ordered as the rows are
+        keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    else:  # far stray points: too many voxels for one integer
+        _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.ravel()
 
     def mean(values):
         values = np.asarray(values, np.float64).reshape(len(inverse), -1)
-        out = np.zeros((len(counts), values.shape[1]))
-        np.add.at(out, inverse, values)
-        return out / counts[:, None]
+        sums = [np.bincount(inverse, weights=values[:, j], minlength=len(counts)) for j in range(values.shape[1])]
+        return np.stack(sums, axis=1) / counts[:, None]
 
     normals = None
     if cloud.normals is not None:

@@ -90,14 +90,67 @@ def _check_glb(path: Path) -> None:
         raise OSError(f"{path}: the GLB written does not read back whole")
 
 
+_PLY_TYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8", "uchar": "u1", "uint8": "u1",
+              "char": "i1", "int8": "i1", "ushort": "<u2", "uint16": "<u2", "short": "<i2", "int16": "<i2",
+              "uint": "<u4", "uint32": "<u4", "int": "<i4", "int32": "<i4"}
+
+
+def _binary_vertex_ply(path: Path) -> PointCloud | None:
+    """A binary little-endian PLY holding only vertices with scalar properties (as ``write_ply`` writes
+    them), read in one pass with NumPy: points (float64), colours, normals and other properties as
+    scalars; None for any other file."""
+    with open(path, "rb") as handle:
+        head = handle.read(1 << 16)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        return None
+    lines = head[:end].decode("ascii", "replace").splitlines()[1:]
+    if not lines or lines[0].split()[:2] != ["format", "binary_little_endian"]:
+        return None
+    count, fields = None, []
+    for line in lines[1:]:
+        parts = line.split()
+        if not parts or parts[0] in ("comment", "obj_info"):
+            continue
+        if parts[0] == "element":
+            if count is not None or parts[1] != "vertex":
+                return None  # faces or other elements: not a plain cloud
+            count = int(parts[2])
+        elif parts[0] == "property" and len(parts) == 3 and parts[1] in _PLY_TYPES:
+            fields.append((parts[2], _PLY_TYPES[parts[1]]))
+        else:
+            return None  # list properties
+    names = [name for name, _ in fields]
+    if count is None or not {"x", "y", "z"} <= set(names):
+        return None
+    dtype = np.dtype(fields)
+    if Path(path).stat().st_size < end + len(b"end_header\n") + count * dtype.itemsize:
+        raise ReconError(f"{path}: truncated (the header promises {count} points)")
+    rows = np.fromfile(path, dtype=dtype, count=count, offset=end + len(b"end_header\n"))
+    if count == 0:
+        raise ReconError(f"{path}: holds no points")
+    points = np.stack([rows[a].astype(np.float64) for a in "xyz"], axis=1)
+    colors = np.stack([rows[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8) \
+        if {"red", "green", "blue"} <= set(names) else None
+    normals = np.stack([rows[a] for a in ("nx", "ny", "nz")], axis=1).astype(np.float32) \
+        if {"nx", "ny", "nz"} <= set(names) else None
+    taken = {"x", "y", "z", "red", "green", "blue", "alpha", "nx", "ny", "nz"}
+    return PointCloud(points, colors, normals, {n: rows[n].copy() for n in names if n not in taken})
+
+
 def read_point_cloud(path: Path, mesh_samples: int = 0) -> PointCloud:
     """Vertices of a PLY/OBJ/STL/GLB file; a file with faces is sampled uniformly on its surface
-    instead when ``mesh_samples`` > 0 (colours and normals dropped)."""
+    instead when ``mesh_samples`` > 0 (colours and normals dropped). A binary cloud as ``write_ply``
+    writes it comes back whole (normals and scalars too), read without trimesh."""
     import trimesh
 
     path = Path(path)
     if not path.is_file():
         raise ReconError(f"{path}: no such point cloud or mesh file")
+    if path.suffix.lower() == ".ply":
+        cloud = _binary_vertex_ply(path)
+        if cloud is not None:
+            return cloud
     try:
         geom = trimesh.load(path, process=False)
     except Exception as exc:  # trimesh raises many types for corrupt files

@@ -1,17 +1,17 @@
 """The mesh stage: ``dense/fused.ply`` (or the depth maps, for TSDF) → ``mesh/mesh.ply``, the surface
-where the cloud supports it (Poisson trimmed to within ``mesh.trim_distance`` octree cells of the
-cloud, and optionally its lowest density quantile), and for Poisson ``mesh/mesh_closed.ply``, a
+where the cloud supports it (Poisson, solved for the cloud averaged over half its finest octree cell,
+trimmed to within ``mesh.trim_distance`` octree cells of the cloud, and optionally its lowest density
+quantile), and for Poisson ``mesh/mesh_closed.ply``, a
 watertight, manifold surface (``recon.mesh``); parts smaller than ``mesh.min_component`` of the largest
 (floating fragments) are removed."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from recon import ReconError
-from recon.io.ply import read_point_cloud, write_mesh
+from recon.geometry.cloud import voxel_down
+from recon.io.ply import PointCloud, read_point_cloud, write_mesh
 from recon.mesh import (
     closed_surface,
     core_points,
@@ -39,16 +39,20 @@ def _mesh(ws, opts) -> dict:
 
     if opts.method == "poisson":
         cloud = read_point_cloud(ws.fused_path)
-        normals = _normals_of(ws.fused_path)
-        vertices, faces, colors = poisson_mesh(cloud.points, normals, cloud.colors, opts.poisson_depth,
+        if cloud.normals is None:
+            raise ReconError(f"{ws.fused_path}: the fused cloud has no normals, which Poisson meshing needs")
+        core = cloud.points[core_points(cloud.points)]
+        extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
+        cell = 1.1 * extent / 2**opts.poisson_depth  # its finest cell
+        # points denser than half a cell add memory, not detail: their mean per half cell is solved for
+        cloud = voxel_down(PointCloud(cloud.points, cloud.colors, cloud.normals), cell / 2)
+        vertices, faces, colors = poisson_mesh(cloud.points, cloud.normals, cloud.colors, opts.poisson_depth,
                                                opts.trim_quantile, opts.poisson_threads)
         core = cloud.points[core_points(cloud.points)]
         closed_vertices, closed_faces, closed_colors = closed_surface(vertices, faces, colors, support=core)
         write_mesh(ws.mesh_dir / "mesh_closed.ply", closed_vertices, closed_faces, closed_colors)
         closed = bool(trimesh.Trimesh(closed_vertices, closed_faces, process=False).is_watertight)
-        extent = float(np.max(core.max(0) - core.min(0)))  # Poisson's octree spans this (× 1.1)
-        vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core,
-                                                opts.trim_distance * 1.1 * extent / 2**opts.poisson_depth)
+        vertices, faces, colors = trim_to_cloud(vertices, faces, colors, core, opts.trim_distance * cell)
     else:  # tsdf
         from recon.stages.dense import load_depth_views
 
@@ -68,13 +72,3 @@ def _mesh(ws, opts) -> dict:
     if opts.method == "poisson":
         counts["closed_mesh_watertight"] = closed
     return counts
-
-
-def _normals_of(path: Path) -> np.ndarray:
-    """Per-vertex normals of a PLY written by ``write_ply``."""
-    import open3d as o3d
-
-    pcd = o3d.io.read_point_cloud(str(path))
-    if not pcd.has_normals():
-        raise ReconError(f"{path}: the fused cloud has no normals, which Poisson meshing needs")
-    return np.asarray(pcd.normals)

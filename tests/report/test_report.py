@@ -60,6 +60,23 @@ def test_report_renders_are_framed_on_the_object_and_images_have_thumbnails(smal
     assert depth and all(d.shape[1] / d.shape[0] > 4 / 3 + 0.3 for d in depth)
 
 
+def test_the_temple_glb_has_the_cameras_up_along_y(small_run):
+    """On the temple (a black background: no ground plane), the files' frame comes from the cameras: their
+    mean up vector, taken into mesh.glb's frame, is within 10° of +Y."""
+    import json
+
+    import pycolmap
+
+    from recon.eval.poses import poses_of
+
+    record = json.loads((small_run.root / "mesh" / "transform.json").read_text())
+    assert record["up_from"] == "cameras"
+    T = np.array(record["T"])
+    rotations = [R for R, _ in poses_of(pycolmap.Reconstruction(str(small_run.root / "sparse" / "0"))).values()]
+    mean_up = T[:3, :3] @ -np.mean([R[1] for R in rotations], axis=0)
+    assert np.degrees(np.arccos(mean_up[1] / np.linalg.norm(mean_up))) < 10
+
+
 def test_report_renders_in_headless_chromium(small_run, tmp_path):
     browser = _chromium()
     url = (small_run.root / "report.html").as_uri()
