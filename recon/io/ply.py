@@ -124,11 +124,11 @@ def _binary_vertex_ply(path: Path) -> PointCloud | None:
     if count is None or not {"x", "y", "z"} <= set(names):
         return None
     dtype = np.dtype(fields)
+    if count == 0:
+        raise ReconError(f"{path}: holds no points")
     if Path(path).stat().st_size < end + len(b"end_header\n") + count * dtype.itemsize:
         raise ReconError(f"{path}: truncated (the header promises {count} points)")
     rows = np.fromfile(path, dtype=dtype, count=count, offset=end + len(b"end_header\n"))
-    if count == 0:
-        raise ReconError(f"{path}: holds no points")
     points = np.stack([rows[a].astype(np.float64) for a in "xyz"], axis=1)
     colors = np.stack([rows[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8) \
         if {"red", "green", "blue"} <= set(names) else None

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from recon import ReconError
 from recon.cli import main
 from recon.io.maps import read_colmap_array, read_pfm, write_colmap_array
 from recon.io.ply import PointCloud, read_mesh, read_point_cloud, write_mesh, write_ply
@@ -47,6 +48,11 @@ def test_ply_obj_glb_round_trip(tmp_path):
     write_ply(tmp_path / "c.ply", cloud)
     back = read_point_cloud(tmp_path / "c.ply")
     assert np.allclose(back.points, cloud.points, atol=1e-6) and (back.colors == 7).all()
+    assert np.allclose(back.normals, cloud.normals) and np.array_equal(back.scalars["views"], np.arange(50))
+    data = (tmp_path / "c.ply").read_bytes()
+    (tmp_path / "short.ply").write_bytes(data[:-10])
+    with pytest.raises(ReconError, match="truncated"):
+        read_point_cloud(tmp_path / "short.ply")
 
 
 @pytest.mark.parametrize("method, good_fraction", [("planesweep", 0.8), ("patchmatch", 0.85), ("sgbm", 0.6)])
