@@ -66,13 +66,14 @@ def closed_surface(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray |
     dims = np.ceil((hi - lo) / voxel).astype(int) + 1
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     count = int(min(2e7, 4 * mesh.area / voxel**2))
-    samples = np.vstack([vertices, trimesh.sample.sample_surface(mesh, count, seed=0)[0]])
 
     def cell(points):
         return tuple(np.clip(np.floor((points - origin) / voxel).astype(int), 0, dims - 1).T)
 
     band = np.zeros(dims, bool)
-    band[cell(samples)] = True
+    band[cell(vertices)] = True
+    for k, n in enumerate(np.diff(np.r_[0:count:1_000_000, count])):  # samples a million at a time
+        band[cell(trimesh.sample.sample_surface(mesh, int(n), seed=k)[0])] = True
     band = ndimage.binary_dilation(band, iterations=seal)
     labels, n = ndimage.label(~band)  # no margin: a sheet running out to the box splits the space there
     centres, normals = mesh.triangles_center, mesh.face_normals
