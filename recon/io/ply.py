@@ -57,19 +57,28 @@ def write_ply(path: Path, cloud: PointCloud) -> None:
                 check=lambda tmp: _check_ply(tmp, {"vertex": n}, n * rows.dtype.itemsize))
 
 
-def ply_header(path: Path) -> tuple[dict[str, int], int]:
-    """Element counts of a PLY file's header and the header's length in bytes."""
+def _header(path: Path) -> tuple[list[str], int] | None:
+    """The lines of a PLY file's header after ``ply`` and the header's length in bytes; None if the file
+    does not start with a PLY header."""
     with open(path, "rb") as handle:
         head = handle.read(1 << 16)
     end = head.find(b"end_header\n")
     if not head.startswith(b"ply\n") or end < 0:
+        return None
+    return head[:end].decode("ascii", "replace").splitlines()[1:], end + len(b"end_header\n")
+
+
+def ply_header(path: Path) -> tuple[dict[str, int], int]:
+    """Element counts of a PLY file's header and the header's length in bytes."""
+    header = _header(path)
+    if header is None:
         raise ReconError(f"{path}: not a PLY file (no header)")
     counts = {}
-    for line in head[:end].decode("ascii", "replace").splitlines():
+    for line in header[0]:
         parts = line.split()
         if len(parts) == 3 and parts[0] == "element":
             counts[parts[1]] = int(parts[2])
-    return counts, end + len(b"end_header\n")
+    return counts, header[1]
 
 
 def _check_ply(path: Path, counts: dict[str, int], body_bytes: int | None = None) -> None:
@@ -99,12 +108,10 @@ def _binary_vertex_ply(path: Path) -> PointCloud | None:
     """A binary little-endian PLY holding only vertices with scalar properties (as ``write_ply`` writes
     them), read in one pass with NumPy: points (float64), colours, normals and other properties as
     scalars; None for any other file."""
-    with open(path, "rb") as handle:
-        head = handle.read(1 << 16)
-    end = head.find(b"end_header\n")
-    if not head.startswith(b"ply\n") or end < 0:
+    header = _header(path)
+    if header is None:
         return None
-    lines = head[:end].decode("ascii", "replace").splitlines()[1:]
+    lines, body = header
     if not lines or lines[0].split()[:2] != ["format", "binary_little_endian"]:
         return None
     count, fields = None, []
@@ -126,9 +133,9 @@ def _binary_vertex_ply(path: Path) -> PointCloud | None:
     dtype = np.dtype(fields)
     if count == 0:
         raise ReconError(f"{path}: holds no points")
-    if Path(path).stat().st_size < end + len(b"end_header\n") + count * dtype.itemsize:
+    if Path(path).stat().st_size < body + count * dtype.itemsize:
         raise ReconError(f"{path}: truncated (the header promises {count} points)")
-    rows = np.fromfile(path, dtype=dtype, count=count, offset=end + len(b"end_header\n"))
+    rows = np.fromfile(path, dtype=dtype, count=count, offset=body)
     points = np.stack([rows[a].astype(np.float64) for a in "xyz"], axis=1)
     colors = np.stack([rows[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8) \
         if {"red", "green", "blue"} <= set(names) else None

@@ -283,16 +283,15 @@ def _evaluation(ws, gt: Path | None) -> str:
 
 def _viewer_frame(ws, rec, points: np.ndarray) -> np.ndarray:
     """4×4 X_view = T X_sfm: the GLB files' Y-up frame (``mesh/transform.json``), or, before the export
-    stage, the cameras' up as +Y."""
-    from recon.geometry import camera_up, y_up_frame
+    stage, the frame it would write (``stages.export.output_frame``)."""
+    from recon.stages.export import output_frame
 
     record = read_json(ws.transform_path)
     if record:
         return np.array(record["T"])
-    rotations = [R for R, *_ in _cameras(rec)] if rec is not None else []
-    if not rotations:
+    if rec is None or not _cameras(rec):
         return np.eye(4)
-    return y_up_frame(camera_up(rotations), rotations[0][2], np.median(points, axis=0))
+    return output_frame(ws, points, "auto")[0]
 
 
 def _textured_mesh(path: Path, max_atlas: int = 2048):
