@@ -74,6 +74,9 @@ class SfmResult:
     failure: str = ""  # without models: why none was built
 
 
+INIT_HUB_IMAGES = 3  # initial pair: every pair of this many best-connected images is a candidate
+
+
 class IncrementalMapper:
     def __init__(self, data: SfmInput, options: SfmOptions, log: logging.Logger | None = None, progress=None):
         self.data = data
@@ -211,13 +214,25 @@ class IncrementalMapper:
 
     # --- initialisation -------------------------------------------------------------------------
     def _initial_pair(self, excluded: set[int]):
-        """Best pair by inliers × triangulation angle among unexcluded images; returns (i, j, R, t)."""
-        candidates = sorted(
+        """Best pair by inliers × triangulation angle among unexcluded images; returns (i, j, R, t).
+
+        Candidates: the ``init_max_candidates`` pairs with most inliers, and every pair of the
+        ``INIT_HUB_IMAGES`` images with most inliers in all (as COLMAP, which tries each partner of
+        its best-connected images): along a sequence the pairs with most inliers are all neighbours
+        with the smallest baselines, and the wider pairs they leave out are the good ones."""
+        usable = sorted(
             ((len(g.inliers), k) for k, g in self.data.geometries.items()
              if g.config in _INITIAL_PAIR_CONFIGS and k[0] not in excluded and k[1] not in excluded
              and len(g.inliers) >= self.opt.init_min_inliers),
             reverse=True,
-        )[: self.opt.init_max_candidates]
+        )
+        total = np.zeros(self.n_images)
+        for n_inl, (i, j) in usable:
+            total[i] += n_inl
+            total[j] += n_inl
+        hubs = set(np.argsort(-total, kind="stable")[:INIT_HUB_IMAGES].tolist())
+        candidates = usable[: self.opt.init_max_candidates] + [
+            c for c in usable[self.opt.init_max_candidates:] if c[1][0] in hubs or c[1][1] in hubs]
         evaluated = []  # (median triangulation angle, points in front, pair and pose)
         for n_inl, (i, j) in candidates:
             g = self.data.geometries[(i, j)]

@@ -285,3 +285,22 @@ def test_global_mapper_on_a_synthetic_sequence():
     assert len(result.models) == 1 and len(model.R) == 30 and not result.unregistered
     metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, {i: (R[i], t[i]) for i in range(30)})
     assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
+
+
+def test_initial_pair_along_a_sequence_is_wider_than_neighbours():
+    """Along a sequence the pairs with most inliers are all neighbours 0.5 m apart (about 3° of
+    triangulation angle): the best-connected images' wider pairs must be candidates too."""
+    from recon.sfm.mapper import _ray_angles_deg, _triangulate_two
+    from recon.synthetic.tracks import sequence_input
+
+    data, _, _ = sequence_input(80)
+    options = SfmOptions(init_max_candidates=5)  # 30 at 400 views, as 5 at 80
+    top = sorted(data.geometries, key=lambda k: -len(data.geometries[k].inliers))[:options.init_max_candidates]
+    assert all(j - i == 1 for i, j in top)  # the case: the most inliers are between neighbours only
+    mapper = IncrementalMapper(data, options)
+    i, j, R, t = mapper._initial_pair(set())
+    g = data.geometries[(i, j)]
+    model = Model(data.camera_unified.copy())
+    n1, n2 = mapper._normalised(model, i, g.inliers[:, 0]), mapper._normalised(model, j, g.inliers[:, 1])
+    angle = np.median(_ray_angles_deg(_triangulate_two(n1, n2, R, t), np.zeros(3), -R.T @ t))
+    assert j - i > 1 and angle >= options.init_min_tri_angle_deg
