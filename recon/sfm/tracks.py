@@ -2,7 +2,7 @@
 
 A component that holds two keypoints of one image (a wrong match somewhere in it) is split rather
 than dropped: its matches are joined again, pairs with more inliers first, skipping each join that
-would put two keypoints of one image into one track.
+would put two keypoints of one image into one track (a compiled union-find, ``_consistent_roots``).
 """
 
 from __future__ import annotations
@@ -10,10 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-
-from recon.graph import UnionFind
 
 
 @dataclass
@@ -45,17 +44,51 @@ class Tracks:
         return rows[keep], owner[keep]
 
 
-def _split_consistently(nodes: np.ndarray, edges: np.ndarray, node_image: np.ndarray) -> list[np.ndarray]:
-    """Union-find over ``edges`` (in order) that never joins two keypoints of one image."""
-    sets = UnionFind(int(n) for n in nodes)
-    images = {int(n): {int(node_image[n])} for n in nodes}  # per root
-    for a, b in edges:
-        ra, rb = sets.find(int(a)), sets.find(int(b))
-        if ra == rb or images[ra] & images[rb]:
+@njit(cache=True)
+def _consistent_roots(n: int, edges: np.ndarray, node_image: np.ndarray, n_images: int) -> np.ndarray:
+    """Union-find over ``edges`` (in order) that never joins two keypoints of one image; the root
+    of each of the n nodes. A set is a linked list of its nodes: a join first stamps the smaller
+    set's images, then looks for them in the larger set (tracks hold at most one node per image)."""
+    parent = np.arange(n)
+    size = np.ones(n, np.int64)
+    nxt = np.full(n, -1)  # linked list of each set's nodes, from its root
+    tail = np.arange(n)
+    stamp = np.full(n_images, -1)
+    for e in range(len(edges)):
+        ra, rb = edges[e, 0], edges[e, 1]
+        while parent[ra] != ra:
+            parent[ra] = parent[parent[ra]]
+            ra = parent[ra]
+        while parent[rb] != rb:
+            parent[rb] = parent[parent[rb]]
+            rb = parent[rb]
+        if ra == rb:
             continue
-        root = sets.union(ra, rb)
-        images[root] = images.pop(ra) | images.pop(rb)
-    return [np.array(g) for g in sets.groups() if len(g) >= 2]
+        if size[ra] < size[rb]:
+            ra, rb = rb, ra
+        node = rb
+        while node >= 0:
+            stamp[node_image[node]] = e
+            node = nxt[node]
+        shared = False
+        node = ra
+        while node >= 0:
+            if stamp[node_image[node]] == e:
+                shared = True
+                break
+            node = nxt[node]
+        if shared:
+            continue
+        parent[rb] = ra
+        size[ra] += size[rb]
+        nxt[tail[ra]] = rb
+        tail[ra] = tail[rb]
+    for k in range(n):
+        root = k
+        while parent[root] != root:
+            root = parent[root]
+        parent[k] = root
+    return parent
 
 
 def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], np.ndarray]) -> Tracks:
@@ -79,26 +112,39 @@ def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], n
     node_image = np.searchsorted(offsets, np.arange(n), side="right") - 1
     nodes = np.nonzero(sizes[labels] >= 2)[0]
     order = nodes[np.argsort(labels[nodes], kind="stable")]
-    splits = np.nonzero(np.diff(labels[order]))[0] + 1
-    groups, conflicting = [], []
-    for group in np.split(order, splits):
-        imgs = node_image[group]
-        (conflicting if len(np.unique(imgs)) != len(imgs) else groups).append(group)
-    if conflicting:
-        bad = np.zeros(n, bool)
-        bad[np.concatenate(conflicting)] = True
-        edge_mask = bad[rows]
+    # a component holding two keypoints of one image is conflicting: it has fewer (label, image) pairs than nodes
+    n_images = len(num_keypoints)
+    distinct = np.bincount(np.unique(labels[order] * n_images + node_image[order]) // n_images, minlength=len(sizes))
+    conflicting = distinct < sizes
+    bad = conflicting[labels[order]]
+    kept = order[~bad]  # consistent components: nodes by label, ascending within each
+    _, kept_sizes = np.unique(labels[kept], return_counts=True)
+    groups_nodes, groups_sizes = [kept], [kept_sizes]
+    if bad.any():
+        # split the conflicting components: their matches joined again, strongest pairs first
+        split = order[bad]
+        local = np.full(n, -1)
+        local[split] = np.arange(len(split))
+        edge_mask = local[rows] >= 0
         by_strength = np.argsort(-weights[edge_mask], kind="stable")
-        edges = np.stack([rows[edge_mask], cols[edge_mask]], axis=1)[by_strength]
-        edge_label = labels[edges[:, 0]]
-        for group in conflicting:
-            groups.extend(_split_consistently(group, edges[edge_label == labels[group[0]]], node_image))
-    sizes = np.array([len(g) for g in groups], np.int64)
+        edges = np.stack([local[rows[edge_mask]], local[cols[edge_mask]]], axis=1)[by_strength]
+        roots = _consistent_roots(len(split), edges, node_image[split], n_images)
+        # the parts of each component by their first node, each part's nodes ascending
+        _, first, part = np.unique(roots, return_index=True, return_inverse=True)
+        part_rank = np.empty(len(first), np.int64)
+        part_rank[np.lexsort((first, labels[split][first]))] = np.arange(len(first))
+        ranked = part_rank[part]
+        sorted_nodes = split[np.argsort(ranked, kind="stable")]
+        part_sizes = np.bincount(ranked)
+        big = part_sizes >= 2
+        groups_nodes.append(sorted_nodes[big[np.repeat(np.arange(len(part_sizes)), part_sizes)]])
+        groups_sizes.append(part_sizes[big])
+    sizes = np.concatenate(groups_sizes).astype(np.int64)
     start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    nodes = np.concatenate(groups).astype(np.int64) if groups else np.zeros(0, np.int64)
+    nodes = np.concatenate(groups_nodes).astype(np.int64)
     imgs = node_image[nodes]
     flat = np.stack([imgs, nodes - offsets[imgs]], axis=1).astype(np.int64)
-    track_of = np.repeat(np.arange(len(groups)), sizes)
+    track_of = np.repeat(np.arange(len(sizes)), sizes)
     slot = np.arange(len(nodes)) - start[track_of]
     for i in np.unique(imgs):
         mine = imgs == i
