@@ -413,11 +413,12 @@ class IncrementalMapper:
             image_camera=self.data.image_camera[images], variable_images=var,
         )
         if variable is not None:  # local: a few iterations, the global ones finish the job
-            ba = BAOptions(self.opt.ba_loss_scale, self.opt.local_ba_max_iterations, 1e-4)
+            ba = BAOptions(self.opt.growth_ba_loss_scale, self.opt.local_ba_max_iterations, 1e-4)
         else:
             last = final if last is None else last
             tolerance = self.opt.final_ba_function_tolerance if last else self.opt.ba_function_tolerance
-            ba = BAOptions(self.opt.ba_loss_scale, self.opt.ba_max_iterations, tolerance)
+            scale = self.opt.ba_loss_scale if last else self.opt.growth_ba_loss_scale
+            ba = BAOptions(scale, self.opt.ba_max_iterations, tolerance)
         report = solve(problem, ba)
         model.ba_seconds += report.seconds
         model.ba_runs += 1
@@ -547,7 +548,8 @@ class IncrementalMapper:
         options = self.opt
         for factor in factors:
             self.opt = replace(options, max_reproj_error=factor * options.max_reproj_error,
-                               ba_loss_scale=factor * options.ba_loss_scale)
+                               ba_loss_scale=factor * options.ba_loss_scale,
+                               growth_ba_loss_scale=factor * options.growth_ba_loss_scale)
             try:
                 self._retriangulate(model)
                 self._bundle_adjust(model, None, refine_intrinsics=True, fixed={min(model.R)})
