@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from recon.geometry import skew
 
@@ -30,25 +30,27 @@ def refine_relative_pose(n1, n2, R, t, scale: float) -> tuple[np.ndarray, np.nda
 
 
 def refine_relative_poses(n1, n2, R, t, scales, max_iterations: int = 100) -> tuple[np.ndarray, np.ndarray]:
-    """``refine_relative_pose`` for k problems at once, all started from (R, t): points (k, n, 2) each,
-    noise levels (k,). Returns rotations (k, 3, 3) and unit translations (k, 3).
+    """``refine_relative_pose`` for k problems at once: points (k, n, 2) each, noise levels (k,), each
+    started from (R, t), one pair for all or one per problem ((k, 3, 3), (k, 3)). Returns rotations
+    (k, 3, 3) and unit translations (k, 3).
 
     Levenberg–Marquardt with the robust cost's Gauss–Newton Hessian (Triggs' correction: weight
     ρ' + 2 s ρ'' per residual, kept positive; gradient weight ρ'), damping per problem; the Jacobian by
     forward differences. The rotation is a rotation vector; the translation a rotation of the initial
     direction by two tangent parameters (no gauge freedom).
     """
-    t = np.asarray(t, float).ravel()
-    t = t / np.linalg.norm(t)
-    a = np.array([1.0, 0, 0]) if abs(t[0]) < 0.9 else np.array([0, 1.0, 0])
+    k = len(n1)
+    t = np.broadcast_to(np.asarray(t, float).reshape(-1, 3), (k, 3))
+    t = t / np.linalg.norm(t, axis=1, keepdims=True)
+    a = np.where((np.abs(t[:, 0]) < 0.9)[:, None], [1.0, 0, 0], [0, 1.0, 0])
     b1 = np.cross(t, a)
-    b1 /= np.linalg.norm(b1)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
     b2 = np.cross(t, b1)
+    t, b1, b2 = t[:, None], b1[:, None], b2[:, None]  # (k, 1, 3): broadcast over the trial poses
     h1, h2 = _homogeneous(n1)[:, None], _homogeneous(n2)[:, None]  # (k, 1, n, 3)
     inv_scale = 1.0 / np.asarray(scales, float)[:, None, None]
-    k = len(n1)
 
-    def poses(P):  # (..., 5) -> rotations (..., 3, 3), unit translations (..., 3)
+    def poses(P):  # (k, m, 5) -> rotations (k, m, 3, 3), unit translations (k, m, 3)
         d = t + P[..., 3:4] * b1 + P[..., 4:5] * b2
         return rodrigues(P[..., :3]), d / np.linalg.norm(d, axis=-1, keepdims=True)
 
@@ -57,7 +59,7 @@ def refine_relative_poses(n1, n2, R, t, scales, max_iterations: int = 100) -> tu
         return _sampson_stack(skew(d) @ R_, h1, h2) * inv_scale
 
     P = np.zeros((k, 5))
-    P[:, :3] = cv2.Rodrigues(np.asarray(R, float))[0].ravel()
+    P[:, :3] = Rotation.from_matrix(np.broadcast_to(np.asarray(R, float).reshape(-1, 3, 3), (k, 3, 3))).as_rotvec()
     r = residuals(P[:, None])[:, 0]
     current = np.log1p(r * r).sum(axis=1)
     damping = np.full(k, 1e-3)
@@ -84,7 +86,8 @@ def refine_relative_poses(n1, n2, R, t, scales, max_iterations: int = 100) -> tu
         active &= ~converged & (damping < 1e8)  # no step decreases the cost: a minimum
         if not active.any():
             break
-    return poses(P)
+    R_, d = poses(P[:, None])
+    return R_[:, 0], d[:, 0]
 
 
 def rodrigues(w: np.ndarray) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 1. View graph: the relative rotation of each verified pair from its essential matrix (its verified
    fundamental or essential matrix through the current intrinsics, else estimated from its
-   inliers), pairs with fewer than ``global_min_pair_inliers`` in front left out.
+   inliers), refined on the inliers it keeps (robust Sampson error); pairs with fewer than
+   ``global_min_pair_inliers`` inliers in front left out.
 2. Rotation averaging: the maximum spanning tree (weights: inliers) gives a first estimate, then
    iteratively reweighted least squares on the tangent-space residuals of all pairs (an L1 start,
    then Geman–McClure weights, as Chatterjee and Govindu). Pairs whose rotation then disagrees by
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -39,10 +41,15 @@ from scipy.spatial.transform import Rotation
 
 from recon.camera.projection import unproject
 from recon.config import SfmOptions
+from recon.geometry.two_view import refine_relative_poses, sampson_errors
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
+from recon.sfm.tracks import build_tracks
 
 COARSE_FACTORS = (8.0, 2.0)  # step 4's first passes: thresholds × these
 MAX_ROUNDS = 3  # steps 1–4 again while the focal moves by more than 2 %
+REFINE_POINTS = 200  # step 1: inliers a relative pose is refined on (evenly spaced; repeated where fewer)
+REFINE_CHUNK = 256  # ... pairs refined at once
+SEED_IMAGES = 20  # images of the incremental seed that calibrates the intrinsics
 
 
 def normalised_keypoints(data: SfmInput, unified: np.ndarray) -> Callable[[int], np.ndarray]:
@@ -59,24 +66,28 @@ def normalised_keypoints(data: SfmInput, unified: np.ndarray) -> Callable[[int],
 
 def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, max_error_px: float,
                        normalised: Callable[[int], np.ndarray] | None = None) -> dict:
-    """(i, j) → (R_ij = cam_j_from_cam_i rotation, inliers in front) for the pairs whose relative pose holds.
+    """(i, j) → (R_ij = cam_j_from_cam_i rotation, inliers in front, rows of the pair's matches that are
+    inliers) for the pairs whose relative pose holds.
 
-    The essential matrix is the pair's verified fundamental matrix (or its essential matrix, through
+    A first essential matrix is the pair's verified fundamental matrix (or its essential matrix, through
     the prior intrinsics it was verified with) seen through the current intrinsics, E = K_jᵀ F K_i
-    (exact where there is no distortion), else estimated from the inliers (MAGSAC); the pose is the
-    decomposition most inliers lie in front of. ``normalised``: ``normalised_keypoints(data, unified)``,
-    to share its unprojections."""
+    (exact where there is no distortion), else estimated from the inliers (MAGSAC). Its correspondences
+    within ``max_error_px`` (Sampson) are the pair's inliers; the decomposition most of them lie in front
+    of starts a robust refinement of the 5-dof pose on up to ``REFINE_POINTS`` of them, all pairs at once
+    (``refine_relative_poses``, Cauchy at 1 px): a minimal-sample or linear E is not the best fit of its
+    inliers. ``normalised``: ``normalised_keypoints(data, unified)``, to share its unprojections."""
     normalised = normalised or normalised_keypoints(data, unified)
 
     def K(params, i):
         fx, fy, cx, cy = params[data.image_camera[i], :4]
         return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
-    out = {}
+    found = []  # (pair, inlier points 1, 2, start R, start t, focal)
     for (i, j), g in sorted(data.geometries.items()):
         if len(g.inliers) < min_inliers:
             continue
         n1, n2 = normalised(i)[g.inliers[:, 0].astype(int)], normalised(j)[g.inliers[:, 1].astype(int)]
+        focal = unified[data.image_camera[[i, j]], :2].mean()
         F = g.F
         if F is None and g.E is not None:
             prior = data.camera_unified
@@ -84,25 +95,38 @@ def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, ma
         if F is not None:
             E = K(unified, j).T @ F @ K(unified, i)
         else:
-            focal = unified[data.image_camera[[i, j]], :2].mean()
             cv2.setRNGSeed(i * 100003 + j)
             E, _ = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.USAC_MAGSAC, 0.9999, max_error_px / focal)
             if E is None or E.shape != (3, 3):
                 continue
-        R, count = _pose_in_front(E, n1, n2)
+        inliers = np.flatnonzero(np.abs(sampson_errors(E, n1, n2)) < max_error_px / focal)
+        if len(inliers) < min_inliers:
+            continue
+        n1, n2 = n1[inliers], n2[inliers]
+        R, t, count = _pose_in_front(E, n1, n2)
         if count >= min_inliers:
-            out[(i, j)] = (R, count)
+            found.append(((i, j), n1, n2, R, t, focal, count, inliers))
+    out = {}
+    for chunk in range(0, len(found), REFINE_CHUNK):
+        part = found[chunk: chunk + REFINE_CHUNK]
+        pick = [np.linspace(0, len(f[1]) - 1, REFINE_POINTS).round().astype(int) for f in part]
+        Rs, _ = refine_relative_poses(np.stack([f[1][k] for f, k in zip(part, pick)]),
+                                      np.stack([f[2][k] for f, k in zip(part, pick)]),
+                                      np.stack([f[3] for f in part]), np.stack([f[4] for f in part]),
+                                      np.array([1.0 / f[5] for f in part]))
+        out.update({f[0]: (R, f[6], f[7]) for f, R in zip(part, Rs)})
     return out
 
 
-def _pose_in_front(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, sample: int = 200) -> tuple[np.ndarray, int]:
-    """The rotation of the decomposition of E that puts most correspondences (normalised, up to
-    ``sample`` of them, evenly spaced) in front of both cameras, and that count scaled to all."""
+def _pose_in_front(E: np.ndarray, x1: np.ndarray, x2: np.ndarray,
+                   sample: int = 200) -> tuple[np.ndarray, np.ndarray, int]:
+    """The pose (R, unit t) of the decomposition of E that puts most correspondences (normalised, up
+    to ``sample`` of them, evenly spaced) in front of both cameras, and that count scaled to all."""
     step = max(1, len(x1) // sample)
     a = np.c_[x1[::step], np.ones(len(x1[::step]))]
     b = np.c_[x2[::step], np.ones(len(x2[::step]))]
     R1, R2, t = cv2.decomposeEssentialMat(E)
-    best, best_count = R1, -1
+    best, best_count = (R1, t.ravel()), -1
     for R, tt in ((R1, t), (R1, -t), (R2, t), (R2, -t)):
         # depths z1, z2 with z2 b = z1 R a + t, least squares per correspondence
         Ra = a @ R.T
@@ -114,8 +138,8 @@ def _pose_in_front(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, sample: int = 
         z2 = (AtA[:, 0, 0] * Atb[:, 1] - AtA[:, 1, 0] * Atb[:, 0]) / np.where(det == 0, 1e-18, det)
         count = int(((z1 > 0) & (z2 > 0)).sum())
         if count > best_count:
-            best, best_count = R, count
-    return best, int(round(best_count * len(x1) / max(len(a), 1)))
+            best, best_count = (R, tt.ravel()), count
+    return best[0], best[1], int(round(best_count * len(x1) / max(len(a), 1)))
 
 
 def average_rotations(n: int, pairs: dict, iterations: int = 100, sigma_deg: float = 5.0):
@@ -230,7 +254,7 @@ class GlobalMapper:
         self.n_images = len(data.keypoints)
 
     def run(self) -> SfmResult:
-        unified = self.data.camera_unified.copy()
+        unified = self._seed_intrinsics()
         model = None
         for attempt in range(MAX_ROUNDS):
             model, reasons = self._poses(unified, model)
@@ -258,6 +282,45 @@ class GlobalMapper:
         failure = "" if models else (next(iter(reasons.values()), "") or "the view graph has no connected part")
         return SfmResult(models, self.refiner.tracks, unregistered, failure=failure)
 
+    def _seed_intrinsics(self) -> np.ndarray:
+        """Intrinsics to start from: those the incremental mapper refines on a seed of the view graph
+        (the best-connected image and the ``SEED_IMAGES`` − 1 images sharing most inliers with the seed
+        so far), for the cameras the seed holds; the priors elsewhere, or where the seed fails to
+        register half its images. Relative rotations are seen through the intrinsics: a focal 28 %
+        off and an unmodelled radial distortion bias them consistently, which no averaging removes."""
+        unified = self.data.camera_unified.copy()
+        if self.opt.fix_intrinsics or not self.data.geometries:
+            return unified
+        weight = np.zeros((self.n_images, self.n_images))
+        for (i, j), g in self.data.geometries.items():
+            weight[i, j] = weight[j, i] = len(g.inliers)
+        seed = [int(np.argmax(weight.sum(1)))]
+        linked = weight[seed[0]].copy()
+        while len(seed) < min(SEED_IMAGES, self.n_images):
+            linked[seed] = -1
+            best = int(np.argmax(linked))
+            if linked[best] <= 0:
+                break
+            seed.append(best)
+            linked += weight[best]
+        if len(seed) < 3:
+            return unified
+        index = {image: k for k, image in enumerate(seed)}
+        subset = SfmInput(
+            keypoints=[self.data.keypoints[i] for i in seed], image_camera=self.data.image_camera[seed],
+            camera_models=self.data.camera_models, camera_unified=unified.copy(),
+            geometries={(index[i], index[j]): g for (i, j), g in self.data.geometries.items()
+                        if i in index and j in index})
+        result = IncrementalMapper(subset, replace(self.opt, max_models=1), self.log).run()
+        if not result.models or len(result.models[0].R) < len(seed) / 2:
+            return unified
+        model = result.models[0]
+        cameras = np.unique(subset.image_camera[list(model.R)])
+        unified[cameras] = model.unified[cameras]
+        self.log.info(f"[sfm] global: intrinsics from a seed of {len(model.R)} images: focal "
+                      + ", ".join(f"{unified[c, 0]:.1f}" for c in cameras) + " px")
+        return unified
+
     def _poses(self, unified: np.ndarray, previous: Model | None) -> tuple[Model | None, dict]:
         """Steps 1–3: a model of poses only (no points), and why images are left out; ``previous``:
         the last round's model, whose distances start the positioning."""
@@ -281,19 +344,25 @@ class GlobalMapper:
         reasons.update({int(i): "no pair of it has a relative pose" for i in np.nonzero(~covered)[0]})
         if len(part) < 2:
             return None, reasons
-        centres = self._positions(R, part, normalised, previous)
+        kept = {(int(i), int(j)) for i, j in zip(I[good], J[good]) if in_part[i] and in_part[j]}
+        matches = {k: self.data.geometries[k].inliers[pairs[k][2]] for k in sorted(kept)}
+        centres = self._positions(R, part, matches, normalised, previous)
         model = Model(unified.copy())
         for i in part:
             model.R[int(i)] = R[i]
             model.t[int(i)] = -R[i] @ centres[i]
         return model, reasons
 
-    def _positions(self, R: np.ndarray, part: np.ndarray, normalised: Callable[[int], np.ndarray],
+    def _positions(self, R: np.ndarray, part: np.ndarray, matches: dict, normalised: Callable[[int], np.ndarray],
                    previous: Model | None) -> np.ndarray:
         """Camera centres (n_images, 3) of the images in ``part``, by global positioning over the
-        tracks seen by at least two of them (``normalised``: image → normalised keypoints), started
-        from ``previous``'s distances where it has them."""
-        tracks = self.refiner.tracks
+        tracks of ``matches`` ((i, j) → the pair's matches that fit its relative pose, for the pairs
+        that agree with the averaged rotations) seen by at least two of them (``normalised``: image →
+        normalised keypoints), started from ``previous``'s distances where it has them (its point of
+        the refiner's track of each observation's keypoint). Tracks of the verified matches would
+        join points through each wrong match, and a wrong bearing pulls a camera the whole way; the
+        refiner's robust triangulation then works on all of them."""
+        tracks = build_tracks([len(k) for k in self.data.keypoints], matches)
         in_part = np.zeros(self.n_images, bool)
         in_part[part] = True
         rows = np.nonzero(in_part[tracks.flat[:, 0]])[0]
@@ -312,7 +381,10 @@ class GlobalMapper:
         scales = None
         if previous is not None:
             known = np.array([int(i) in previous.R for i in range(self.n_images)])
-            X = np.array([previous.points.get(int(p), np.full(3, np.nan)) for p in point_ids])[point]
+            refiner_track = np.concatenate(self.refiner.tracks.of_keypoint)[
+                np.cumsum([0] + [len(k) for k in self.data.keypoints])[images] + kp]
+            X = np.array([previous.points.get(int(p), np.full(3, np.nan)) if p >= 0 else np.full(3, np.nan)
+                          for p in refiner_track])
             C = np.array([-previous.R[i].T @ previous.t[i] if known[i] else np.full(3, np.nan)
                           for i in range(self.n_images)])[images]
             inverse = 1.0 / np.linalg.norm(X - C, axis=1)
