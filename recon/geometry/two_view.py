@@ -50,43 +50,46 @@ def refine_relative_poses(n1, n2, R, t, scales, max_iterations: int = 100) -> tu
     h1, h2 = _homogeneous(n1)[:, None], _homogeneous(n2)[:, None]  # (k, 1, n, 3)
     inv_scale = 1.0 / np.asarray(scales, float)[:, None, None]
 
-    def poses(P):  # (k, m, 5) -> rotations (k, m, 3, 3), unit translations (k, m, 3)
-        d = t + P[..., 3:4] * b1 + P[..., 4:5] * b2
+    def poses(P, idx):  # problems idx, (len(idx), m, 5) -> rotations (.., m, 3, 3), unit translations (.., m, 3)
+        d = t[idx] + P[..., 3:4] * b1[idx] + P[..., 4:5] * b2[idx]
         return rodrigues(P[..., :3]), d / np.linalg.norm(d, axis=-1, keepdims=True)
 
-    def residuals(P):  # (k, m, 5) -> (k, m, n)
-        R_, d = poses(P)
-        return _sampson_stack(skew(d) @ R_, h1, h2) * inv_scale
+    def residuals(P, idx):  # (len(idx), m, 5) -> (len(idx), m, n)
+        R_, d = poses(P, idx)
+        return _sampson_stack(skew(d) @ R_, h1[idx], h2[idx]) * inv_scale[idx]
 
     P = np.zeros((k, 5))
     P[:, :3] = Rotation.from_matrix(np.broadcast_to(np.asarray(R, float).reshape(-1, 3, 3), (k, 3, 3))).as_rotvec()
-    r = residuals(P[:, None])[:, 0]
+    everyone = np.arange(k)
+    r = residuals(P[:, None], everyone)[:, 0]
     current = np.log1p(r * r).sum(axis=1)
     damping = np.full(k, 1e-3)
-    active = np.ones(k, bool)
+    active = everyone  # the problems still iterating: only they are evaluated
     eye = np.eye(5)
     for _ in range(max_iterations):
-        steps = 1.5e-8 * np.maximum(1.0, np.abs(P))  # (k, 5)
-        J = (residuals(P[:, None] + steps[:, None] * eye) - r[:, None]) / steps[:, :, None]  # (k, 5, n)
-        s = r * r
+        Pa, ra, ca = P[active], r[active], current[active]
+        steps = 1.5e-8 * np.maximum(1.0, np.abs(Pa))  # (a, 5)
+        J = (residuals(Pa[:, None] + steps[:, None] * eye, active) - ra[:, None]) / steps[:, :, None]  # (a, 5, n)
+        s = ra * ra
         A = np.einsum("kin,kjn->kij", J * np.maximum((1 - s) / (1 + s) ** 2, 1e-3)[:, None], J)
-        g = np.einsum("kin,kn->ki", J, r / (1 + s))
+        g = np.einsum("kin,kn->ki", J, ra / (1 + s))
         diag = np.einsum("kii->ki", A) + 1e-12
-        step = np.linalg.solve(A + damping[:, None, None] * diag[:, :, None] * eye, -g[..., None])[..., 0]
-        r_new = residuals((P + step)[:, None])[:, 0]
+        lam = damping[active]
+        step = np.linalg.solve(A + lam[:, None, None] * diag[:, :, None] * eye, -g[..., None])[..., 0]
+        r_new = residuals((Pa + step)[:, None], active)[:, 0]
         new = np.log1p(r_new * r_new).sum(axis=1)
-        better = active & (new < current)
+        better = new < ca
         # converged: a step that gains, or would gain to first order, almost nothing (at the minimum the
         # cost's rounding rejects such steps)
         predicted = -2 * np.einsum("ki,ki->k", g, step)
-        converged = (better & (current - new < 1e-6 * current)) | (~better & (predicted < 1e-6 * current))
-        P[better], r[better] = P[better] + step[better], r_new[better]
-        current = np.where(better, new, current)
-        damping = np.where(better, np.maximum(damping / 10, 1e-9), damping * 10)
-        active &= ~converged & (damping < 1e8)  # no step decreases the cost: a minimum
-        if not active.any():
+        converged = (better & (ca - new < 1e-6 * ca)) | (~better & (predicted < 1e-6 * ca))
+        won = active[better]
+        P[won], r[won], current[won] = Pa[better] + step[better], r_new[better], new[better]
+        damping[active] = np.where(better, np.maximum(lam / 10, 1e-9), lam * 10)
+        active = active[~converged & (damping[active] < 1e8)]  # no step decreases the cost: a minimum
+        if not len(active):
             break
-    R_, d = poses(P[:, None])
+    R_, d = poses(P[:, None], everyone)
     return R_[:, 0], d[:, 0]
 
 
