@@ -304,3 +304,28 @@ def test_initial_pair_along_a_sequence_is_wider_than_neighbours():
     n1, n2 = mapper._normalised(model, i, g.inliers[:, 0]), mapper._normalised(model, j, g.inliers[:, 1])
     angle = np.median(_ray_angles_deg(_triangulate_two(n1, n2, R, t), np.zeros(3), -R.T @ t))
     assert j - i > 1 and angle >= options.init_min_tri_angle_deg
+
+
+def test_relative_rotations_are_refined_and_keep_only_the_matches_that_fit():
+    """The global mapper's view graph on an aerial survey (0.5 px noise, 5 % wrong matches appended to
+    each pair, no verified F: MAGSAC's E, whose rotations are 1.2° off in median): rotations refined
+    on the inliers, wrong matches left out of the rows it returns."""
+    from recon.geometry import rotation_angle_deg
+    from recon.sfm.global_mapper import relative_rotations
+    from recon.synthetic.tracks import FOCAL, aerial_input
+
+    data, R, t = aerial_input(30)
+    unified = data.camera_unified.copy()
+    unified[0, :2], unified[0, 4] = FOCAL, -0.02  # the true intrinsics
+    pairs = relative_rotations(data, unified, 30, 4.0)
+    assert len(pairs) >= 0.9 * len(data.geometries)
+    errors = [rotation_angle_deg(Rij @ R[i] @ R[j].T) for (i, j), (Rij, _, _) in pairs.items()]
+    assert np.median(errors) < 0.3, np.median(errors)
+    wrong = kept_wrong = right = kept_right = 0
+    for (i, j), (_, _, rows) in pairs.items():
+        n = len(data.geometries[(i, j)].inliers)
+        n_wrong = n - round(n / 1.05)  # _observe appends int(5 % of the true matches) wrong ones
+        wrong, right = wrong + n_wrong, right + n - n_wrong
+        kept_wrong += int((rows >= n - n_wrong).sum())
+        kept_right += int((rows < n - n_wrong).sum())
+    assert kept_wrong < 0.05 * wrong and kept_right > 0.95 * right, (kept_wrong, wrong, kept_right, right)
