@@ -549,7 +549,7 @@ class IncrementalMapper:
         for factor in factors:
             self.opt = replace(options, max_reproj_error=factor * options.max_reproj_error,
                                ba_loss_scale=factor * options.ba_loss_scale,
-                               growth_ba_loss_scale=factor * options.growth_ba_loss_scale)
+                               growth_ba_loss_scale=factor * options.ba_loss_scale)
             try:
                 self._retriangulate(model)
                 self._bundle_adjust(model, None, refine_intrinsics=True, fixed={min(model.R)})
