@@ -1,5 +1,7 @@
 """Global SfM: rotation averaging, then all camera centres and points at once, then our bundle adjustment.
 
+0. Intrinsics: the incremental mapper's on a seed of the view graph (``SEED_IMAGES`` images around the
+   best-connected one), for the cameras it holds.
 1. View graph: the relative rotation of each verified pair from its essential matrix (its verified
    fundamental or essential matrix through the current intrinsics, else estimated from its
    inliers), refined on the inliers it keeps (robust Sampson error); pairs with fewer than
@@ -10,7 +12,8 @@
    more than ``global_max_rotation_error_deg`` are dropped, and the largest connected part is kept.
 3. Global positioning (the formulation GLOMAP published, Pan et al. 2024): camera centres c_i,
    track points X_k and one scale d per observation minimise Σ ρ(‖d (X_k − c_i) − v_ik‖) over the
-   world-frame unit bearings v_ik, from all scales d = 1. Solved by alternation: for fixed scales the
+   world-frame unit bearings v_ik, from all scales d = 1, over tracks of only the matches that fit
+   their pair's refined pose in the pairs step 2 kept. Solved by alternation: for fixed scales the
    problem separates by axis and is linear (the points eliminated, a camera Laplacian solved), for
    fixed positions each scale is a clamped projection; Cauchy weights are refreshed each round.
 4. The model: two passes of triangulation and global BA at 8× and 2× the reprojection thresholds
@@ -82,7 +85,7 @@ def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, ma
         fx, fy, cx, cy = params[data.image_camera[i], :4]
         return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
-    found = []  # (pair, inlier points 1, 2, start R, start t, focal)
+    found = []  # (pair, inlier points 1, 2, start R, start t, focal, inliers in front, inlier rows)
     for (i, j), g in sorted(data.geometries.items()):
         if len(g.inliers) < min_inliers:
             continue
@@ -286,8 +289,8 @@ class GlobalMapper:
         """Intrinsics to start from: those the incremental mapper refines on a seed of the view graph
         (the best-connected image and the ``SEED_IMAGES`` − 1 images sharing most inliers with the seed
         so far), for the cameras the seed holds; the priors elsewhere, or where the seed fails to
-        register half its images. Relative rotations are seen through the intrinsics: a focal 28 %
-        off and an unmodelled radial distortion bias them consistently, which no averaging removes."""
+        register half its images. Relative rotations are seen through the intrinsics: a wrong focal
+        and an unmodelled radial distortion bias them consistently, which no averaging removes."""
         unified = self.data.camera_unified.copy()
         if self.opt.fix_intrinsics or not self.data.geometries:
             return unified
