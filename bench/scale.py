@@ -2,7 +2,7 @@
 
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
     python bench/scale.py --sequence N [--cluster-size C]   (cluster-split SfM only; default 200, 50)
-    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial]   (mapping time by N)
+    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial] [--sides S1,S2]   (mapping time by N)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
 executor and worker count, and the speed-up over one local worker; then the cluster-split SfM
@@ -154,14 +154,17 @@ def map_side(side: str, database: str, out: str) -> dict:
     return {"wall_s": wall, "peak_rss_mb": peak_rss_mb(), "poses": poses}
 
 
-def mapping_scale(sizes: list[int], scene: str) -> None:
-    """Mapping time by N: ours against pycolmap's incremental and global mappers (module docstring)."""
+SIDES = ("recon-incremental", "colmap", "recon-global", "glomap")
+
+
+def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES) -> None:
+    """Mapping time by N: ours against pycolmap's incremental and global mappers (module docstring);
+    ``sides``: some of ``SIDES``."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     from recon.eval.poses import evaluate_poses
 
-    sides = ("recon-incremental", "colmap", "recon-global", "glomap")
     print(f"synthetic {scene}, mapping only: each side reads the same database in a fresh process")
     times = {s: {} for s in sides}
     print(f"{'N':>4} {'side':<17} {'map s':>8} {'peak MiB':>8} {'registered':>10} {'AUC@1':>6} {'AUC@5':>6} "
@@ -179,9 +182,10 @@ def mapping_scale(sizes: list[int], scene: str) -> None:
                        if m else f"{'-':>6} {'-':>6} {'-':>6} {'-':>8}")
                 print(f"{n:>4} {side:<17} {run['wall_s']:>8.1f} {run['peak_rss_mb']:>8.0f} "
                       f"{len(run['poses']):>6}/{n:<3} {auc}", flush=True)
-            print(f"{n:>4} mapping time, ours over pycolmap's: incremental "
-                  f"{times['recon-incremental'][n] / times['colmap'][n]:.2f}, global "
-                  f"{times['recon-global'][n] / times['glomap'][n]:.2f}", flush=True)
+            for ours, theirs in (("recon-incremental", "colmap"), ("recon-global", "glomap")):
+                if ours in sides and theirs in sides:
+                    print(f"{n:>4} mapping time, {ours} over {theirs}: {times[ours][n] / times[theirs][n]:.2f}",
+                          flush=True)
     large = [n for n in sizes if n >= 100]
     if len(large) >= 2:
         for side in sides:
@@ -193,7 +197,11 @@ def main() -> int:
     if sys.argv[1:2] == ["--mapping"]:
         sizes = sys.argv[2] if len(sys.argv) > 2 and not sys.argv[2].startswith("--") else "50,100,200,400"
         scene = sys.argv[sys.argv.index("--scene") + 1] if "--scene" in sys.argv else "sequence"
-        mapping_scale([int(n) for n in sizes.split(",")], scene)
+        sides = tuple(sys.argv[sys.argv.index("--sides") + 1].split(",")) if "--sides" in sys.argv else SIDES
+        if set(sides) - set(SIDES):
+            print(f"--sides: each of {', '.join(SIDES)}", file=sys.stderr)
+            return 2
+        mapping_scale([int(n) for n in sizes.split(",")], scene, sides)
         return 0
     if sys.argv[1:2] == ["--sequence"]:
         n = int(sys.argv[2]) if len(sys.argv) > 2 else 200
