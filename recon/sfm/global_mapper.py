@@ -386,8 +386,8 @@ class GlobalMapper:
             known = np.array([int(i) in previous.R for i in range(self.n_images)])
             refiner_track = np.concatenate(self.refiner.tracks.of_keypoint)[
                 np.cumsum([0] + [len(k) for k in self.data.keypoints])[images] + kp]
-            X = np.array([previous.points.get(int(p), np.full(3, np.nan)) if p >= 0 else np.full(3, np.nan)
-                          for p in refiner_track])
+            ids, which = np.unique(refiner_track, return_inverse=True)  # -1 (no track): no point, NaN
+            X = np.array([previous.points.get(int(p), np.full(3, np.nan)) for p in ids])[which]
             C = np.array([-previous.R[i].T @ previous.t[i] if known[i] else np.full(3, np.nan)
                           for i in range(self.n_images)])[images]
             inverse = 1.0 / np.linalg.norm(X - C, axis=1)
