@@ -3,10 +3,11 @@
 For a reference view and its sources, fronto-parallel planes are swept at depths uniform in inverse
 depth across the view's depth range, and each slanted family (planes parallel to a scene plane seen at
 a grazing angle, e.g. the ground) likewise over its range of nᵀX; a pixel keeps the family that
-matches best. Each source is warped onto the reference by the plane's homography (OpenCV), compared
-by normalised cross-correlation over a window computed with box filters (cost independent of the
-window size), and the best ``best_k`` sources are averaged per pixel (robust to occlusion in the
-others; where only one source sees the pixel, that one). The cost volume is smoothed by semi-global
+matches best. Each source is warped onto the reference by the plane's homography (OpenCV, a band of
+rows at a time), compared by normalised cross-correlation over a window whose sums one compiled pass
+keeps as running sums (cost independent of the window size), and the best ``best_k`` sources are
+averaged per pixel (robust to occlusion in the others; where only one source sees the pixel, that
+one). The cost volume is smoothed by semi-global
 aggregation (``recon.stereo.sgm``) and the depth taken at the minimum with parabola refinement; pixels
 without texture, with a weak best NCC or an ambiguous minimum get no depth.
 """
@@ -17,11 +18,14 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from recon.camera import integer_centred
 from recon.stereo.sgm import aggregate, winner_take_all
 
 COST_LEVELS = 63  # quantised cost: (1 − NCC) / 2 × COST_LEVELS
+OUTSIDE = -1e7  # warp border value: any bilinear tap outside the source makes a sample negative
+BAND_ROWS = 64  # reference rows swept at a time: one band's arrays stay in the core's cache
 
 
 @dataclass
@@ -36,13 +40,6 @@ class PlaneSweepOptions:
     uniqueness: float = 0.02
     min_texture: float = 1.5   # grey-level std over the window
     single_source_penalty: float = 0.05  # cost (½(1 − NCC)) added where one source only sees a pixel
-
-
-def plane_homography(K_ref, K_src, R_rel, t_rel, depth: float, normal=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """Reference pixel → source pixel for the plane nᵀX = depth of the reference camera (n = (0, 0, 1):
-    z = depth), where X_src = R_rel X_ref + t_rel: H = K_src (R_rel + t_rel nᵀ / depth) K_ref⁻¹."""
-    n = np.asarray(normal, np.float64)
-    return K_src @ (R_rel + np.outer(t_rel, n) / depth) @ np.linalg.inv(K_ref)
 
 
 def num_planes(K_ref, w: int, h: int, sources, depth_range, options: PlaneSweepOptions,
@@ -107,54 +104,141 @@ def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, sources: list[tuple[np.ndarr
     return depth, ncc
 
 
+@njit(cache=True)
+def _reflect(i, n):
+    """Index i folded into [0, n) as OpenCV's BORDER_REFLECT (fedcba|abcdef)."""
+    if i < 0:
+        return -i - 1
+    if i >= n:
+        return 2 * n - i - 1
+    return i
+
+
+@njit(cache=True, error_model="numpy")
+def _add_source_cost(warped, top, ref, mean_r, half_over_r, radius, y0, best, second, seen, first):
+    """One warped source's cost ½ (1 − NCC) over the (2·radius + 1)² window for the reference rows
+    y0 … y0 + len(best) − 1, folded into the running smallest two per pixel (``best``, ``second``; set
+    instead of folded when ``first``) and counted in ``seen`` where the source sees the pixel
+    (``warped`` ≥ 0; elsewhere the cost is 1 and the sample counts as 0 in its neighbours' windows).
+    ``warped`` holds the reference rows from ``top`` on, those windows included. Window sums by rows
+    then columns, borders reflected."""
+    h, w = ref.shape
+    size = 2 * radius + 1
+    scale = np.float32(1.0 / (size * size))
+    zero, one, half = np.float32(0), np.float32(1), np.float32(0.5)
+    run1 = np.zeros(w, np.float64)  # running sums over the window's rows of x, x², x·ref
+    run2 = np.zeros(w, np.float64)
+    run12 = np.zeros(w, np.float64)
+    col1 = np.empty(w + 2 * radius, np.float32)  # the same as float32, padded by reflection
+    col2 = np.empty(w + 2 * radius, np.float32)
+    col12 = np.empty(w + 2 * radius, np.float32)
+    in1, in2, in12 = col1[radius:radius + w], col2[radius:radius + w], col12[radius:radius + w]
+    sum1 = np.empty(w, np.float32)  # window sums of one row
+    sum2 = np.empty(w, np.float32)
+    sum12 = np.empty(w, np.float32)
+    cost_row = np.empty(w, np.float32)
+    for k in range(-radius, radius + 1):
+        yy = _reflect(y0 + k, h)
+        wr, rr = warped[yy - top], ref[yy]
+        for c in range(w):
+            x = np.float64(max(wr[c], zero))
+            run1[c] += x
+            run2[c] += x * x
+            run12[c] += x * rr[c]
+    for y in range(y0, y0 + best.shape[0]):
+        if y > y0:  # the row entering the window, less the one leaving it
+            y_in, y_out = _reflect(y + radius, h), _reflect(y - radius - 1, h)
+            w_in, r_in, w_out, r_out = warped[y_in - top], ref[y_in], warped[y_out - top], ref[y_out]
+            for c in range(w):
+                x_in, x_out = np.float64(max(w_in[c], zero)), np.float64(max(w_out[c], zero))
+                run1[c] += x_in - x_out
+                run2[c] += x_in * x_in - x_out * x_out
+                run12[c] += x_in * r_in[c] - x_out * r_out[c]
+        for c in range(w):
+            in1[c], in2[c], in12[c] = run1[c], run2[c], run12[c]
+        for k in range(radius):
+            col1[radius - 1 - k], col1[w + radius + k] = col1[radius + k], col1[w + radius - 1 - k]
+            col2[radius - 1 - k], col2[w + radius + k] = col2[radius + k], col2[w + radius - 1 - k]
+            col12[radius - 1 - k], col12[w + radius + k] = col12[radius + k], col12[w + radius - 1 - k]
+        sum1[:] = 0
+        sum2[:] = 0
+        sum12[:] = 0
+        for k in range(size):
+            for c in range(w):
+                sum1[c] += col1[c + k]
+                sum2[c] += col2[c + k]
+                sum12[c] += col12[c + k]
+        wr, mr, hr = warped[y - top], mean_r[y], half_over_r[y]
+        b, s, n = best[y - y0], second[y - y0], seen[y - y0]
+        for c in range(w):
+            mean_s = sum1[c] * scale
+            cov = sum12[c] * scale - mean_s * mr[c]
+            var = sum2[c] * scale - mean_s * mean_s
+            std_s = np.sqrt(var if var > zero else zero) + np.float32(1e-3)
+            cost_row[c] = half - min(max(cov * hr[c] / std_s, -half), half) if wr[c] >= zero else one
+        if first:
+            for c in range(w):
+                b[c] = cost_row[c]
+                s[c] = one
+                n[c] = 1 if wr[c] >= zero else 0
+        else:
+            for c in range(w):
+                s[c] = min(s[c], max(b[c], cost_row[c]))
+                b[c] = min(b[c], cost_row[c])
+                n[c] += 1 if wr[c] >= zero else 0
+
+
+@njit(cache=True)
+def _quantised_plane(best, second, seen, use_two, single_source_penalty, out):
+    """The plane's cost per pixel in COST_LEVELS units: the mean of the best two sources where two see
+    the pixel, else the best one raised by ``single_source_penalty`` (the scene's edges; one comparison
+    is weaker evidence than two); only the best one when ``use_two`` is false."""
+    h, w = best.shape
+    penalty = np.float32(single_source_penalty)
+    for y in range(h):
+        for c in range(w):
+            if not use_two:
+                cost = best[y, c]
+            elif seen[y, c] >= 2:
+                cost = (best[y, c] + second[y, c]) * np.float32(0.5)
+            else:
+                cost = min(best[y, c] + penalty, np.float32(1))
+            out[y, c] = np.uint8(np.rint(cost * np.float32(COST_LEVELS)))
+
+
 def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, options):
     """One plane family's (WTA index, NCC at it, validity, swept 1/c values)."""
     h, w = ref.shape
-    win, k = options.window, min(options.best_k, len(sources))
+    k = min(options.best_k, len(sources))
     near, far = c_range
     n = num_planes(K_ref, w, h, sources, c_range, options, normal)
     inv = np.linspace(1.0 / near, 1.0 / far, n)
     planes = np.empty((n, h, w), np.uint8)  # plane-major while filled (one contiguous write per plane)
-    ones = [np.ones(img.shape, np.uint8) for img, *_ in sources]
     half_over_r = np.float32(0.5) / (std_r + np.float32(1e-3))
-    for d, inverse_c in enumerate(inv):
-        best = second = None
-        seen = np.zeros((h, w), np.uint8)  # sources that see the pixel on this plane
-        for s, (img, K_src, R_rel, t_rel) in enumerate(sources):
-            H = plane_homography(Kr, integer_centred(K_src), R_rel, t_rel, 1.0 / inverse_c, normal)
-            flags = cv2.WARP_INVERSE_MAP
-            warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR | flags)
-            # where the source sees the pixel (a warped mask: box filters would spread NaN borders)
-            inside = cv2.warpPerspective(ones[s], H, (w, h), flags=cv2.INTER_NEAREST | flags)
-            mean_s = _box(warped, win)
-            cov = _box(warped * ref, win)
-            cov -= mean_s * mean_r
-            std_s = _box(warped * warped, win)
-            std_s -= mean_s * mean_s
-            np.maximum(std_s, 0, out=std_s)
-            np.sqrt(std_s, out=std_s)
-            std_s += np.float32(1e-3)
-            # cost = ½ (1 − NCC), NCC clipped to [−1, 1]
-            cost = cov
-            cost *= half_over_r
-            cost /= std_s
-            np.clip(cost, -0.5, 0.5, out=cost)
-            np.subtract(np.float32(0.5), cost, out=cost)
-            np.maximum(cost, np.float32(1) - inside, out=cost)  # 1 where the source does not see the pixel
-            seen += inside
-            if k == 1 or len(sources) == 1:
-                best = cost if best is None else np.minimum(best, cost)
-            elif best is None:
-                best, second = cost, np.full_like(cost, 1.0)
-            else:  # running smallest two
-                np.minimum(second, np.maximum(best, cost), out=second)
-                np.minimum(best, cost, out=best)
-        # the best two where two sources see the pixel, else the one that does (the scene's edges), its
-        # cost raised by ``single_source_penalty`` (one comparison is weaker evidence than two)
-        aggregated = best if second is None else np.where(
-            seen >= 2, (best + second) * np.float32(0.5), np.minimum(best + np.float32(options.single_source_penalty), 1))
-        aggregated *= np.float32(COST_LEVELS)
-        planes[d] = np.rint(aggregated, out=aggregated)
+    # H(1/c) = K_src (R_rel + t_rel nᵀ / c) K_ref⁻¹ = A + B / c for every plane at once
+    homographies = []
+    for _, K_src, R_rel, t_rel in sources:
+        Ks, Kr_inv = integer_centred(K_src), np.linalg.inv(Kr)
+        A, B = Ks @ R_rel @ Kr_inv, Ks @ np.outer(t_rel, normal) @ Kr_inv
+        homographies.append(A[None] + inv[:, None, None] * B[None])
+    radius = options.window // 2
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    for y0 in range(0, h, BAND_ROWS):
+        y1 = min(y0 + BAND_ROWS, h)
+        if h - y1 < radius:  # a last band shorter than the window's reach joins this one
+            y1 = h
+        top, bottom = max(y0 - radius, 0), min(y1 + radius, h)
+        shift = np.array([[1.0, 0, 0], [0, 1, top], [0, 0, 1]])  # warped row i is reference row top + i
+        best, second = np.empty((y1 - y0, w), np.float32), np.empty((y1 - y0, w), np.float32)
+        seen = np.empty((y1 - y0, w), np.uint8)  # sources that see the pixel on this plane
+        for d in range(n):
+            for s, (img, *_) in enumerate(sources):
+                warped = cv2.warpPerspective(img, homographies[s][d] @ shift, (w, bottom - top), flags=flags,
+                                             borderMode=cv2.BORDER_CONSTANT, borderValue=OUTSIDE)
+                _add_source_cost(warped, top, ref, mean_r, half_over_r, radius, y0, best, second, seen, s == 0)
+            _quantised_plane(best, second, seen, k == 2, options.single_source_penalty, planes[d, y0:y1])
+        if y1 == h:
+            break
     volume = np.ascontiguousarray(planes.transpose(1, 2, 0))  # (h, w, n) for the aggregation
     del planes
     guide = np.clip(ref, 0, 255).astype(np.uint8)

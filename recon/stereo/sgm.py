@@ -1,4 +1,4 @@
-"""Census-transform matching cost with semi-global aggregation (Hirschmüller 2008), in NumPy.
+"""Census-transform matching cost (NumPy) with semi-global aggregation (Hirschmüller 2008, compiled).
 
 For rectified pairs: a left pixel (x, y) matches the right pixel (x − d, y), d in [0, num_disparities).
 The census cost (Hamming distance of 7×9 census descriptors) is insensitive to exposure and gain
@@ -10,6 +10,7 @@ parabola refinement; pixels that fail the uniqueness test are ``inf``.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 CENSUS_WINDOW = (7, 9)  # rows × columns: 62 comparisons, one uint64 per pixel
 
@@ -42,47 +43,48 @@ def cost_volume(left: np.ndarray, right: np.ndarray, num_disparities: int) -> np
     return cost
 
 
-def _add_path(cost: np.ndarray, gray: np.ndarray, dy: int, dx: int, p1: int, p2: int, total: np.ndarray) -> None:
-    """Add the path costs L_r along direction (dy, dx) to ``total``, scanning columns (dx ≠ 0) or rows
-    (dx = 0); one column of L_r is held at a time."""
+@njit(cache=True)
+def _path_step(prev, c, edge, p1, p2, out):
+    """One step of a path: L(d) = c(d) + min(L'(d), L'(d ± 1) + P1, min L' + P2') − min L', with L' the
+    previous pixel's path costs and P2' = max(P1 + 1, P2 / (1 + edge / 8)) lowered at intensity edges."""
+    n = len(c)
+    best = prev[0]
+    for d in range(1, n):
+        best = min(best, prev[d])
+    jump = best + max(p1 + 1, p2 // (1 + edge // 8))
+    for d in range(n):
+        step = prev[d]
+        if d > 0:
+            step = min(step, prev[d - 1] + p1)
+        if d < n - 1:
+            step = min(step, prev[d + 1] + p1)
+        out[d] = min(step, jump) - best + c[d]
+
+
+@njit(cache=True)
+def _add_path(cost, gray, dy, dx, p1, p2, total):
+    """Add the path costs L_r along direction (dy, dx) to ``total``, row by row (one row of L_r held, or
+    one pixel's for horizontal paths); a path starts (L_r = cost) where its previous pixel is outside."""
     h, w, n = cost.shape
-    if dx == 0:  # vertical paths: scan rows, transpose the problem (views: the sums land in ``total``)
-        _add_path(cost.transpose(1, 0, 2), gray.T, 0, dy, p1, p2, total.transpose(1, 0, 2))
-        return
-    xs = range(w) if dx > 0 else range(w - 1, -1, -1)
-    prev = None
-    g = gray.astype(np.int32)
-    p1_, p2_ = np.uint16(p1), np.uint16(p2)  # uint16 throughout: L − min L stays within cost + P2
-    for x in xs:
-        c = cost[:, x, :]
-        if prev is None:
-            cur = c.astype(np.uint16)
-        else:
-            if dy:  # the previous pixel on a diagonal path is one row up (dy = 1) or down
-                prev = np.roll(prev, dy, axis=0)
-                prev_g = np.roll(g[:, x - dx], dy)
-                start = 0 if dy > 0 else h - 1
-                prev[start] = c[start]  # a path enters the image here
+    prev = np.empty((w, n), np.int32)
+    cur = np.empty((w, n), np.int32)
+    for i in range(h):
+        y = i if dy >= 0 else h - 1 - i
+        for j in range(w):
+            x = j if dx >= 0 else w - 1 - j
+            py, px = y - dy, x - dx
+            c, out = cost[y, x], cur[x]
+            if px < 0 or px >= w or py < 0 or py >= h:
+                for d in range(n):
+                    out[d] = c[d]
             else:
-                prev_g = g[:, x - dx]
-            edge = np.abs(g[:, x] - prev_g)
-            best = prev.min(axis=1, keepdims=True)
-            jump = best + np.maximum(p1 + 1, p2 // (1 + edge // 8)).astype(np.uint16)[:, None]
-            # min(L(d), L(d ± 1) + P1, min L + P2'), less min L, plus the cost
-            step = np.empty_like(prev)
-            if n > 1:
-                np.minimum(prev[:, 2:], prev[:, :-2], out=step[:, 1:-1])
-                step[:, 0], step[:, -1] = prev[:, 1], prev[:, -2]
-            else:
-                step[:] = prev + p2_
-            step += p1_
-            np.minimum(step, prev, out=step)
-            np.minimum(step, jump, out=step)
-            step -= best
-            step += c
-            cur = step
-        total[:, x, :] += cur
-        prev = cur
+                edge = abs(np.int32(gray[y, x]) - np.int32(gray[py, px]))
+                _path_step(prev[px] if dy != 0 else cur[px], c, edge, p1, p2, out)
+            t = total[y, x]
+            for d in range(n):
+                t[d] += out[d]
+        if dy != 0:
+            prev, cur = cur, prev
 
 
 PATHS = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, 1), (1, -1), (-1, -1))
@@ -95,6 +97,7 @@ def aggregate(cost: np.ndarray, gray: np.ndarray, p1: int = 7, p2: int = 100, pa
     largest = int(np.iinfo(cost.dtype).max) if np.issubdtype(cost.dtype, np.integer) else int(cost.max())
     dtype = np.uint16 if len(paths) * (largest + max(p1, p2) + 1) < np.iinfo(np.uint16).max else np.uint32
     total = np.zeros(cost.shape, dtype)
+    gray = np.ascontiguousarray(gray, np.int32)
     for dy, dx in paths:
         _add_path(cost, gray, dy, dx, p1, p2, total)
     return total
