@@ -26,6 +26,8 @@ from recon.stereo.sgm import aggregate, winner_take_all
 COST_LEVELS = 63  # quantised cost: (1 − NCC) / 2 × COST_LEVELS
 OUTSIDE = -1e7  # warp border value: any bilinear tap outside the source makes a sample negative
 BAND_ROWS = 64  # reference rows swept at a time: one band's arrays stay in the core's cache
+SGM_BAND_VOXELS = 48 << 20  # semi-global sums held at once (uint16: 96 MiB), a band of rows at a time ...
+SGM_OVERLAP = 64  # ... aggregated with this many more rows on each side, where its vertical paths enter
 
 
 @dataclass
@@ -189,10 +191,10 @@ def _add_source_cost(warped, top, ref, mean_r, half_over_r, radius, y0, best, se
 
 
 @njit(cache=True)
-def _quantised_plane(best, second, seen, use_two, single_source_penalty, out):
-    """The plane's cost per pixel in COST_LEVELS units: the mean of the best two sources where two see
-    the pixel, else the best one raised by ``single_source_penalty`` (the scene's edges; one comparison
-    is weaker evidence than two); only the best one when ``use_two`` is false."""
+def _quantised_plane(best, second, seen, use_two, single_source_penalty, volume, d):
+    """Plane d's cost per pixel in COST_LEVELS units, into ``volume[:, :, d]``: the mean of the best two
+    sources where two see the pixel, else the best one raised by ``single_source_penalty`` (the scene's
+    edges; one comparison is weaker evidence than two); only the best one when ``use_two`` is false."""
     h, w = best.shape
     penalty = np.float32(single_source_penalty)
     for y in range(h):
@@ -203,7 +205,24 @@ def _quantised_plane(best, second, seen, use_two, single_source_penalty, out):
                 cost = (best[y, c] + second[y, c]) * np.float32(0.5)
             else:
                 cost = min(best[y, c] + penalty, np.float32(1))
-            out[y, c] = np.uint8(np.rint(cost * np.float32(COST_LEVELS)))
+            volume[y, c, d] = np.uint8(np.rint(cost * np.float32(COST_LEVELS)))
+
+
+def _smoothed_minimum(volume, guide, options, band_voxels=SGM_BAND_VOXELS):
+    """Winner-take-all plane index (sub-plane, ``inf`` where not unique) of the semi-globally smoothed
+    cost volume (four paths), a band of rows at a time so that only one band's sums are held; each band
+    is aggregated with ``SGM_OVERLAP`` more rows on each side, so that its vertical paths come from
+    there and not from the band's edge."""
+    h, w, n = volume.shape
+    rows = max(SGM_OVERLAP, band_voxels // (w * n))
+    index = np.empty((h, w), np.float32)
+    for y0 in range(0, h, rows):
+        y1 = min(y0 + rows, h)
+        top, bottom = max(y0 - SGM_OVERLAP, 0), min(y1 + SGM_OVERLAP, h)
+        smoothed = aggregate(volume[top:bottom], guide[top:bottom], options.p1, options.p2,
+                             paths=((0, 1), (0, -1), (1, 0), (-1, 0)))
+        index[y0:y1] = winner_take_all(smoothed, options.uniqueness)[y0 - top:y1 - top]
+    return index
 
 
 def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, options):
@@ -213,7 +232,7 @@ def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, optio
     near, far = c_range
     n = num_planes(K_ref, w, h, sources, c_range, options, normal)
     inv = np.linspace(1.0 / near, 1.0 / far, n)
-    planes = np.empty((n, h, w), np.uint8)  # plane-major while filled (one contiguous write per plane)
+    volume = np.empty((h, w, n), np.uint8)  # every plane's quantised cost, pixel-major for the aggregation
     half_over_r = np.float32(0.5) / (std_r + np.float32(1e-3))
     # H(1/c) = K_src (R_rel + t_rel nᵀ / c) K_ref⁻¹ = A + B / c for every plane at once
     homographies = []
@@ -236,14 +255,10 @@ def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, optio
                 warped = cv2.warpPerspective(img, homographies[s][d] @ shift, (w, bottom - top), flags=flags,
                                              borderMode=cv2.BORDER_CONSTANT, borderValue=OUTSIDE)
                 _add_source_cost(warped, top, ref, mean_r, half_over_r, radius, y0, best, second, seen, s == 0)
-            _quantised_plane(best, second, seen, k == 2, options.single_source_penalty, planes[d, y0:y1])
+            _quantised_plane(best, second, seen, k == 2, options.single_source_penalty, volume[y0:y1], d)
         if y1 == h:
             break
-    volume = np.ascontiguousarray(planes.transpose(1, 2, 0))  # (h, w, n) for the aggregation
-    del planes
-    guide = np.clip(ref, 0, 255).astype(np.uint8)
-    smoothed = aggregate(volume, guide, options.p1, options.p2, paths=((0, 1), (0, -1), (1, 0), (-1, 0)))
-    index = winner_take_all(smoothed, options.uniqueness)
+    index = _smoothed_minimum(volume, np.clip(ref, 0, 255).astype(np.uint8), options)
     valid = np.isfinite(index) & (std_r > options.min_texture)
     i0 = np.clip(np.nan_to_num(np.round(index), posinf=0).astype(int), 0, n - 1)
     raw = np.take_along_axis(volume, i0[:, :, None], 2)[:, :, 0].astype(np.float32) / COST_LEVELS

@@ -1,6 +1,6 @@
 """The plane sweep's compiled kernels against plain references: the windowed NCC cost of one warped
-source (against OpenCV box filters) and the semi-global path sums (against the recurrence written out
-pixel by pixel)."""
+source (against OpenCV box filters), the semi-global path sums (against the recurrence written out
+pixel by pixel) and their band-by-band minimum (against the whole volume at once)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from recon.mvs.planesweep import OUTSIDE, _add_source_cost
+from recon.mvs.planesweep import (
+    COST_LEVELS,
+    OUTSIDE,
+    PlaneSweepOptions,
+    _add_source_cost,
+    _smoothed_minimum,
+)
 from recon.stereo.sgm import PATHS, aggregate
 
 
@@ -84,3 +90,23 @@ def test_semi_global_path_sums_follow_the_recurrence(paths):
     cost = rng.integers(0, 64, (6, 7, 5)).astype(np.uint8)
     gray = rng.integers(0, 255, (6, 7)).astype(np.uint8)
     np.testing.assert_array_equal(aggregate(cost, gray, 2, 24, paths), _path_sums_by_hand(cost, gray, paths, 2, 24))
+
+
+def test_smoothed_minimum_band_by_band_matches_one_band():
+    """Bands aggregated with their overlap give the same planes as the whole volume at once."""
+    rng = np.random.default_rng(7)
+    h, w, n = 150, 40, 24
+    yy, xx = np.mgrid[0:h, 0:w]
+    true = 4 + 12 * (0.5 + 0.5 * np.sin(yy / 23.0) * np.cos(xx / 17.0))  # a smooth surface, in planes
+    cost = np.abs(np.arange(n)[None, None, :] - true[:, :, None]) * 4 + rng.normal(0, 3, (h, w, n))
+    cost[40:70] = rng.integers(20, 40, (30, w, n))  # a textureless stretch: the rows around it decide
+    volume = np.clip(cost, 0, COST_LEVELS).astype(np.uint8)
+    guide = rng.integers(0, 255, (h, w)).astype(np.uint8)
+    options = PlaneSweepOptions()
+    whole = _smoothed_minimum(volume, guide, options, band_voxels=h * w * n)
+    banded = _smoothed_minimum(volume, guide, options, band_voxels=20 * w * n)  # 20-row bands
+    same = (whole == banded) | (np.isinf(whole) & np.isinf(banded))
+    assert same.mean() > 0.999
+    error = np.abs(np.where(np.isfinite(whole), whole, 0) - true)
+    error[~np.isfinite(whole)] = np.nan
+    assert np.nanmean(np.r_[error[:40], error[70:]]) < 0.5  # and the planes follow the surface
