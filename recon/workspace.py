@@ -111,14 +111,23 @@ class Workspace:
     def views_path(self) -> Path:
         return self.dense_dir / "views.json"
 
-    def depth_map_path(self, name: str) -> Path:
-        return self.dense_dir / "stereo" / "depth_maps" / f"{name}.photometric.bin"
+    def map_kind(self, name: str) -> str:
+        """The kind of a view's final depth map: ``geometric`` where PatchMatch's geometric pass wrote
+        one, else ``photometric``."""
+        geometric = self.dense_dir / "stereo" / "depth_maps" / f"{name}.geometric.bin"
+        return "geometric" if geometric.exists() else "photometric"
 
-    def normal_map_path(self, name: str) -> Path:
-        return self.dense_dir / "stereo" / "normal_maps" / f"{name}.photometric.bin"
+    def depth_map_path(self, name: str, kind: str | None = None) -> Path:
+        """A view's depth map of ``kind`` (photometric or geometric; by default its final one)."""
+        return self.dense_dir / "stereo" / "depth_maps" / f"{name}.{kind or self.map_kind(name)}.bin"
 
-    def confidence_path(self, name: str) -> Path:
-        return self.dense_dir / "stereo" / "confidence" / f"{name}.ncc.bin"
+    def normal_map_path(self, name: str, kind: str | None = None) -> Path:
+        return self.dense_dir / "stereo" / "normal_maps" / f"{name}.{kind or self.map_kind(name)}.bin"
+
+    def confidence_path(self, name: str, kind: str | None = None) -> Path:
+        kind = kind or self.map_kind(name)
+        return self.dense_dir / "stereo" / "confidence" / (f"{name}.ncc.bin" if kind == "photometric"
+                                                           else f"{name}.{kind}.ncc.bin")
 
     @property
     def fused_path(self) -> Path:

@@ -14,6 +14,12 @@ into the next, which helps weakly textured areas. Seeds: the sparse points the v
 depth, facing the camera), or random planes within the depth range. Pixels whose best NCC is below
 ``min_ncc`` or whose window has no texture get no depth; fusion's multi-view consistency does the rest.
 
+Geometric consistency (``patchmatch_geometric``, ACMM's and COLMAP's second pass): once every view has
+its photometric depth map, each view iterates again from its own planes, a hypothesis now costing its
+photometric cost plus, per source, ``geom_weight`` × the forward–backward reprojection error (px,
+capped at ``geom_max_error``) through that source's depth map: the pixel's point projected into the
+source, lifted with the source's depth there and projected back.
+
 Randomness is a hash of (pixel, iteration, draw): runs are reproducible and independent of threads.
 Pixel coordinates in the kernels are OpenCV's (centres at integers); K is upper-triangular (PINHOLE).
 """
@@ -28,7 +34,7 @@ from numba import njit
 
 from recon.camera import integer_centred
 
-NO_COST = 2.0  # 1 − NCC of a plane that no source sees
+NO_COST = 4.0  # cost of a plane that no source sees (above any photometric plus geometric cost)
 
 
 @dataclass
@@ -45,6 +51,9 @@ class PatchMatchOptions:
     sigma_space: float = 5.0   # ... and px
     max_slant_deg: float = 80.0  # normals at most this far from facing the camera
     seed: int = 0
+    geometric_iterations: int = 2  # red-black iterations of the geometric pass
+    geom_weight: float = 0.3   # cost per px of forward-backward reprojection error ...
+    geom_max_error: float = 3.0  # ... capped at this (px)
 
 
 @njit(cache=True)
@@ -137,10 +146,11 @@ def _patch(ref, x, y, radius, step, sigma_color, sigma_space, offsets, values, w
 
 
 @njit(cache=True)
-def _cost(x, y, depth, n0, n1, n2, Kinv, A, b, srcs, shapes, count, offsets, values, weights, best_k, costs):
-    """Multi-view cost (mean of the best ``best_k`` sources' 1 − NCC) of the plane through pixel
-    (x, y) at ``depth`` with normal n, for the reference patch given by ``offsets``/``values``/
-    ``weights``; ``NO_COST`` where it is not seen."""
+def _cost(x, y, depth, n0, n1, n2, Kinv, A, b, srcs, shapes, count, offsets, values, weights, best_k, costs, geo):
+    """Multi-view cost (mean of the best ``best_k`` sources' 1 − NCC, each plus its geometric term when
+    ``geo`` holds the sources' depth maps) of the plane through pixel (x, y) at ``depth`` with normal n,
+    for the reference patch given by ``offsets``/``values``/``weights``; ``NO_COST`` where it is not
+    seen."""
     r0, r1 = _ray(Kinv, x, y)
     c = depth * (n0 * r0 + n1 * r1 + n2)
     if depth <= 0 or c >= -1e-12:
@@ -192,6 +202,8 @@ def _cost(x, y, depth, n0, n1, n2, Kinv, A, b, srcs, shapes, count, offsets, val
             if var_r > 1e-6 and var_s > 1e-6:
                 ncc = (sw * swrs - swr * sws) / np.sqrt(var_r * var_s)
                 cost = 1.0 - max(-1.0, min(1.0, ncc))
+        if cost < NO_COST and geo[3] > 0:
+            cost += geo[3] * _reprojection_error(x, y, cx / cz, cy / cz, s, geo)
         costs[s] = cost
     # the mean of the best k seen
     total, taken = 0.0, 0
@@ -206,6 +218,25 @@ def _cost(x, y, depth, n0, n1, n2, Kinv, A, b, srcs, shapes, count, offsets, val
         taken += 1
         costs[j] = 1e9
     return total / taken if taken else NO_COST
+
+
+@njit(cache=True)
+def _reprojection_error(x, y, u, v, s, geo):
+    """Forward-backward error (px) of reference pixel (x, y), seen at (u, v) in source s: lifted with the
+    source's depth at its nearest pixel and projected back (ref pixel ∝ D M (u, v, 1) − g); the cap
+    where the source has no depth there. ``geo``: (source depth maps S×H×W, M S×3×3, g S×3, weight,
+    cap)."""
+    depths, M, g, cap = geo[0], geo[1], geo[2], geo[4]
+    iu, iv = int(u + 0.5), int(v + 0.5)
+    if not (0 <= iu < depths.shape[2] and 0 <= iv < depths.shape[1]) or depths[s, iv, iu] <= 0:
+        return cap
+    D = depths[s, iv, iu]
+    q0 = D * (M[s, 0, 0] * u + M[s, 0, 1] * v + M[s, 0, 2]) - g[s, 0]
+    q1 = D * (M[s, 1, 0] * u + M[s, 1, 1] * v + M[s, 1, 2]) - g[s, 1]
+    q2 = D * (M[s, 2, 0] * u + M[s, 2, 1] * v + M[s, 2, 2]) - g[s, 2]
+    if q2 <= 0:
+        return cap
+    return min(cap, np.sqrt((q0 / q2 - x) ** 2 + (q1 / q2 - y) ** 2))
 
 
 @njit(cache=True)
@@ -226,7 +257,7 @@ _NEIGHBOURS = np.array([[0, -1], [0, 1], [-1, 0], [1, 0], [0, -5], [0, 5], [-5, 
 
 
 @njit(cache=True)
-def _iterate(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near, far, it, params):
+def _iterate(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near, far, it, params, geo):
     """One red-black iteration: each colour in turn, every pixel of it takes the best of its plane, its
     neighbours' planes and random perturbations."""
     h, w = ref.shape
@@ -256,7 +287,7 @@ def _iterate(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near,
                     if d < near or d > far:
                         continue
                     value = _cost(x, y, d, q0, q1, q2, Kinv, A, b, srcs, shapes, count, offsets, values, weights,
-                                  best_k, costs)
+                                  best_k, costs, geo)
                     if value < bc:
                         bd, b0, b1, b2, bc = d, q0, q1, q2, value
                 # refinement: a random plane, and the best one's depth, normal or both perturbed
@@ -280,7 +311,7 @@ def _iterate(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near,
                     if d < near or d > far:
                         continue
                     value = _cost(x, y, d, m0, m1, m2, Kinv, A, b, srcs, shapes, count, offsets, values, weights,
-                                  best_k, costs)
+                                  best_k, costs, geo)
                     if value < bc:
                         bd, b0, b1, b2, bc = d, m0, m1, m2, value
                 depth[y, x], cost[y, x] = bd, bc
@@ -288,7 +319,7 @@ def _iterate(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near,
 
 
 @njit(cache=True)
-def _initialise(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near, far, seeds, params):
+def _initialise(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near, far, seeds, params, geo):
     """Random planes within the depth range, the sparse ``seeds`` (x, y, depth; OpenCV pixels) facing
     the camera where they are; then every pixel's cost."""
     h, w = ref.shape
@@ -315,7 +346,7 @@ def _initialise(ref, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, ne
                 continue
             count = _patch(ref, x, y, radius, step, sigma_color, sigma_space, offsets, values, weights)
             cost[y, x] = _cost(x, y, depth[y, x], normal[y, x, 0], normal[y, x, 1], normal[y, x, 2], Kinv, A, b,
-                               srcs, shapes, count, offsets, values, weights, best_k, costs)
+                               srcs, shapes, count, offsets, values, weights, best_k, costs, geo)
 
 
 @njit(cache=True)
@@ -344,6 +375,48 @@ def _scaled(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return np.diag([sx, sy, 1.0]) @ K
 
 
+def _level(ref, K_ref, sources, scale, options):
+    """One resolution level: (reference as float64, K⁻¹ of its OpenCV pixels, sources padded into one
+    array, their shapes, A = K_src R_rel K_ref⁻¹ and b = K_src t_rel per source, textured pixels)."""
+    h, w = ref.shape
+    wl, hl = max(8, int(round(w * scale))), max(8, int(round(h * scale)))
+    ref_l = ref if scale == 1 else cv2.resize(ref, (wl, hl), interpolation=cv2.INTER_AREA)
+    src_l = [img if scale == 1 else cv2.resize(img, (max(8, int(round(img.shape[1] * scale))),
+                                                     max(8, int(round(img.shape[0] * scale)))),
+                                               interpolation=cv2.INTER_AREA) for img, *_ in sources]
+    Kinv = np.linalg.inv(integer_centred(_scaled(K_ref, wl / w, hl / h)))
+    shapes = np.array([img.shape for img in src_l], np.int64)
+    srcs = np.zeros((len(src_l), shapes[:, 0].max(), shapes[:, 1].max()), np.float32)
+    A = np.empty((len(sources), 3, 3))
+    b = np.empty((len(sources), 3))
+    for s, (img, (full, K_src, R_rel, t_rel)) in enumerate(zip(src_l, sources)):
+        srcs[s, : img.shape[0], : img.shape[1]] = img
+        Ks = integer_centred(_scaled(K_src, img.shape[1] / full.shape[1], img.shape[0] / full.shape[0]))
+        A[s] = Ks @ R_rel @ Kinv
+        b[s] = Ks @ t_rel
+    mean = cv2.boxFilter(ref_l, -1, (options.window, options.window), borderType=cv2.BORDER_REFLECT)
+    sq = cv2.boxFilter(ref_l * ref_l, -1, (options.window, options.window), borderType=cv2.BORDER_REFLECT)
+    textured = np.sqrt(np.maximum(sq - mean * mean, 0)) > options.min_texture
+    return ref_l.astype(np.float64), Kinv, srcs, shapes, A, b, textured
+
+
+def _params(options: PatchMatchOptions) -> np.ndarray:
+    return np.array([options.window // 2, options.window_step, options.best_k, options.sigma_color,
+                     options.sigma_space, np.cos(np.radians(options.max_slant_deg)), options.seed], np.float64)
+
+
+_NO_GEOMETRY = (np.zeros((1, 1, 1), np.float32), np.zeros((1, 3, 3)), np.zeros((1, 3)), 0.0, 0.0)
+
+
+def _result(depth, normal, cost, options):
+    """(depth with inf where unknown, NCC, normals with 0 where unknown), float32: pixels seen, with a
+    depth and an NCC of at least ``min_ncc``."""
+    ncc = 1.0 - cost
+    valid = (cost < NO_COST) & (ncc >= options.min_ncc) & (depth > 0)
+    return (np.where(valid, depth, np.inf).astype(np.float32), np.where(valid, ncc, 0).astype(np.float32),
+            np.where(valid[..., None], normal, 0).astype(np.float32))
+
+
 def patchmatch(ref: np.ndarray, K_ref: np.ndarray, sources: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
                depth_range: tuple[float, float], options: PatchMatchOptions,
                seeds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -355,48 +428,56 @@ def patchmatch(ref: np.ndarray, K_ref: np.ndarray, sources: list[tuple[np.ndarra
     sparse points the view observes, COLMAP pixels."""
     h, w = ref.shape
     near, far = depth_range
-    params = np.array([options.window // 2, options.window_step, options.best_k, options.sigma_color,
-                       options.sigma_space, np.cos(np.radians(options.max_slant_deg)), options.seed], np.float64)
+    params = _params(options)
     seeds = np.zeros((0, 3)) if seeds is None else np.asarray(seeds, np.float64)
     depth = normal = None
     Kinv_prev = None
     for level in range(options.levels - 1, -1, -1):
-        scale = 0.5**level
-        wl, hl = max(8, int(round(w * scale))), max(8, int(round(h * scale)))
-        sx, sy = wl / w, hl / h
-        ref_l = ref if level == 0 else cv2.resize(ref, (wl, hl), interpolation=cv2.INTER_AREA)
-        src_l = [img if level == 0 else cv2.resize(img, (max(8, int(round(img.shape[1] * scale))),
-                                                         max(8, int(round(img.shape[0] * scale)))),
-                                                   interpolation=cv2.INTER_AREA) for img, *_ in sources]
-        Kr = integer_centred(_scaled(K_ref, sx, sy))
-        Kinv = np.linalg.inv(Kr)
-        shapes = np.array([img.shape for img in src_l], np.int64)
-        srcs = np.zeros((len(src_l), shapes[:, 0].max(), shapes[:, 1].max()), np.float32)
-        A = np.empty((len(sources), 3, 3))
-        b = np.empty((len(sources), 3))
-        for s, (img, (full, K_src, R_rel, t_rel)) in enumerate(zip(src_l, sources)):
-            srcs[s, : img.shape[0], : img.shape[1]] = img
-            Ks = integer_centred(_scaled(K_src, img.shape[1] / full.shape[1], img.shape[0] / full.shape[0]))
-            A[s] = Ks @ R_rel @ Kinv
-            b[s] = Ks @ t_rel
-        mean = cv2.boxFilter(ref_l, -1, (options.window, options.window), borderType=cv2.BORDER_REFLECT)
-        sq = cv2.boxFilter(ref_l * ref_l, -1, (options.window, options.window), borderType=cv2.BORDER_REFLECT)
-        textured = np.sqrt(np.maximum(sq - mean * mean, 0)) > options.min_texture
+        ref64, Kinv, srcs, shapes, A, b, textured = _level(ref, K_ref, sources, 0.5**level, options)
+        hl, wl = ref64.shape
         depth_l = np.zeros((hl, wl))
         normal_l = np.zeros((hl, wl, 3))
         if depth is not None:
             _upsample(depth, normal, Kinv_prev, Kinv, depth_l, normal_l)
         cost_l = np.empty((hl, wl))
-        seeds_l = seeds * np.array([sx, sy, 1.0]) - np.array([0.5, 0.5, 0.0])
-        ref64 = ref_l.astype(np.float64)
+        seeds_l = seeds * np.array([wl / w, hl / h, 1.0]) - np.array([0.5, 0.5, 0.0])
         _initialise(ref64, srcs, shapes, A, b, Kinv, depth_l, normal_l, cost_l, textured, near, far,
-                    seeds_l if depth is None else np.zeros((0, 3)), params)
+                    seeds_l if depth is None else np.zeros((0, 3)), params, _NO_GEOMETRY)
         iterations = options.iterations if level == 0 else options.coarse_iterations
         for it in range(iterations):
             _iterate(ref64, srcs, shapes, A, b, Kinv, depth_l, normal_l, cost_l, textured, near, far,
-                     it + (0 if depth is None else 1), params)
+                     it + (0 if depth is None else 1), params, _NO_GEOMETRY)
         depth, normal, cost, Kinv_prev = depth_l, normal_l, cost_l, Kinv
-    ncc = 1.0 - cost
-    valid = (cost < NO_COST) & (ncc >= options.min_ncc) & (depth > 0)
-    return (np.where(valid, depth, np.inf).astype(np.float32), np.where(valid, ncc, 0).astype(np.float32),
-            np.where(valid[..., None], normal, 0).astype(np.float32))
+    return _result(depth, normal, cost, options)
+
+
+def patchmatch_geometric(ref: np.ndarray, K_ref: np.ndarray,
+                         sources: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                         depth_range: tuple[float, float], options: PatchMatchOptions, depth: np.ndarray,
+                         normal: np.ndarray, source_depths: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The geometric pass, at full resolution, from the view's photometric ``depth`` (H×W, 0 or inf
+    where none) and ``normal`` (H×W×3); ``source_depths``: each source's photometric depth map (its
+    image's size, 0 where none). Returns as ``patchmatch``; the NCC is the final plane's photometric one."""
+    near, far = depth_range
+    params = _params(options)
+    ref64, Kinv, srcs, shapes, A, b, textured = _level(ref, K_ref, sources, 1, options)
+    Kr = np.linalg.inv(Kinv)
+    maps = np.zeros((len(sources), shapes[:, 0].max(), shapes[:, 1].max()), np.float32)
+    M, g = np.empty((len(sources), 3, 3)), np.empty((len(sources), 3))
+    for s, (src_depth, (_, K_src, R_rel, t_rel)) in enumerate(zip(source_depths, sources)):
+        maps[s, : src_depth.shape[0], : src_depth.shape[1]] = np.where(np.isfinite(src_depth), src_depth, 0)
+        M[s] = Kr @ R_rel.T @ np.linalg.inv(integer_centred(K_src))
+        g[s] = Kr @ R_rel.T @ t_rel
+    geo = (maps, M, g, float(options.geom_weight), float(options.geom_max_error))
+    known = np.isfinite(depth) & (depth > 0)
+    depth = np.where(known, depth, 0).astype(np.float64)
+    normal = np.where(known[..., None], normal, 0).astype(np.float64)
+    cost = np.empty(depth.shape)
+    _initialise(ref64, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near, far, np.zeros((0, 3)),
+                params, geo)
+    for it in range(options.geometric_iterations):  # perturbations as small as after the photometric pass
+        _iterate(ref64, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near, far,
+                 options.iterations + it, params, geo)
+    _initialise(ref64, srcs, shapes, A, b, Kinv, depth, normal, cost, textured, near, far, np.zeros((0, 3)),
+                params, _NO_GEOMETRY)  # the final planes' photometric cost, for the NCC and the filter
+    return _result(depth, normal, cost, options)

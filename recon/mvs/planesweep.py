@@ -222,6 +222,7 @@ def _smoothed_minimum(volume, guide, options, band_voxels=SGM_BAND_VOXELS):
         smoothed = aggregate(volume[top:bottom], guide[top:bottom], options.p1, options.p2,
                              paths=((0, 1), (0, -1), (1, 0), (-1, 0)))
         index[y0:y1] = winner_take_all(smoothed, options.uniqueness)[y0 - top:y1 - top]
+        del smoothed  # before the next band's sums
     return index
 
 

@@ -11,6 +11,9 @@ Workspace layout (COLMAP's dense layout where it has one):
     dense/stereo/normal_maps/IMAGE.photometric.bin unit normals in the camera frame (patchmatch; 0 = none)
     dense/stereo/confidence/IMAGE.ncc.bin          confidence: NCC of the chosen depth (planesweep, patchmatch),
                                                    or the fraction of pairs agreeing with the median (sgbm)
+    dense/stereo/*/IMAGE.geometric.bin, confidence/IMAGE.geometric.ncc.bin
+                                                   the same after PatchMatch's geometric-consistency pass
+                                                   (``dense.geometric_iterations``); later stages take these
     dense/views.json                               cameras, sources and depth ranges per view
     dense/fused.ply                                fused cloud (colours, normals, supporting views), in the
                                                    frame of sparse/0, with every SfM model that overlaps it
@@ -36,11 +39,12 @@ def clear(ws) -> None:
 
 
 def _depth_unit(job: dict) -> dict:
-    """One reference view's depth map, in a worker: reads its images, runs PatchMatch, SGBM or the plane
-    sweep (also for an sgbm view that has no source close enough), writes the normals (PatchMatch), the
+    """One reference view's depth map, in a worker: reads its images, runs PatchMatch (photometric, or
+    the geometric pass from the photometric maps of the view and its sources), SGBM or the plane sweep
+    (also for an sgbm view that has no source close enough), writes the normals (PatchMatch), the
     confidence and then the depth map (which marks the view done); returns the method and the share of
     pixels with a depth."""
-    from recon.mvs.patchmatch import PatchMatchOptions, patchmatch
+    from recon.mvs.patchmatch import PatchMatchOptions, patchmatch, patchmatch_geometric
     from recon.mvs.planesweep import PlaneSweepOptions, plane_sweep
     from recon.mvs.sgbm import SgbmOptions, sgbm_depth
 
@@ -54,7 +58,16 @@ def _depth_unit(job: dict) -> dict:
                for s in job["sources"]]
     ref, K, depth_range = gray(job["image"]), np.array(job["K"]), tuple(job["depth_range"])
     result, method = None, job["method"]
-    if method == "patchmatch":
+    if method == "patchmatch" and "source_depth_paths" in job:
+        source_depths = [read_colmap_array(Path(p)) if Path(p).exists() else np.zeros(img.shape, np.float32)
+                         for p, (img, *_) in zip(job["source_depth_paths"], sources)]
+        depth, confidence, normals = patchmatch_geometric(
+            ref, K, sources, depth_range, PatchMatchOptions(**job["patchmatch"]),
+            read_colmap_array(Path(job["initial_depth_path"])), read_colmap_array(Path(job["initial_normal_path"])),
+            source_depths)
+        write_colmap_array(Path(job["normal_path"]), normals)
+        result, method = (depth, confidence), "patchmatch-geometric"
+    elif method == "patchmatch":
         depth, confidence, normals = patchmatch(ref, K, sources, depth_range, PatchMatchOptions(**job["patchmatch"]),
                                                 np.array(job["seeds"]).reshape(-1, 3))
         write_colmap_array(Path(job["normal_path"]), normals)
@@ -119,8 +132,9 @@ def run(ctx) -> dict:
     sweep = {"window": opts.window, "pixels_per_depth": opts.pixels_per_depth, "max_depths": opts.max_depths,
              "min_ncc": opts.min_ncc}
     patch = {"window": opts.patch_window, "iterations": opts.patch_iterations, "levels": opts.patch_levels,
-             "min_ncc": opts.min_ncc}
-    records, jobs = [], []
+             "geometric_iterations": opts.geometric_iterations, "min_ncc": opts.min_ncc}
+    geometric = opts.method == "patchmatch" and opts.geometric_iterations > 0
+    records, jobs, views_jobs = [], [], []
     for m, views, points in models:
         select_sources(views, points, opts.num_sources)
         use_planes = opts.slanted_planes and opts.method == "planesweep"
@@ -134,8 +148,6 @@ def run(ctx) -> dict:
             if not v.sources or v.depth_range[0] <= 0:
                 ctx.log.warning(f"[dense] {v.name}: no source views or sparse points; no depth map")
                 continue
-            if ws.depth_map_path(v.name).exists():
-                continue  # resumed
             srcs = []
             for s in v.sources:
                 src = views[s]
@@ -144,24 +156,32 @@ def run(ctx) -> dict:
                              "R_rel": R_rel.tolist(), "t_rel": (src.t - R_rel @ v.t).tolist()})
             slanted = [{"normal": n.tolist(), "range": list(r)}
                        for n, r in slanted_planes(v, planes, points)]
-            jobs.append({"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
-                         "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
-                         "planesweep": sweep, "slanted": slanted, "sgbm": {"block_size": opts.block_size},
-                         "patchmatch": patch, "seeds": _seeds(v, points) if opts.method == "patchmatch" else [],
-                         "normal_path": str(ws.normal_map_path(v.name)),
-                         "depth_path": str(ws.depth_map_path(v.name)),
-                         "confidence_path": str(ws.confidence_path(v.name))})
+            job = {"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
+                   "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
+                   "planesweep": sweep, "slanted": slanted, "sgbm": {"block_size": opts.block_size},
+                   "patchmatch": patch, "seeds": _seeds(v, points) if opts.method == "patchmatch" else [],
+                   "normal_path": str(ws.normal_map_path(v.name, "photometric")),
+                   "depth_path": str(ws.depth_map_path(v.name, "photometric")),
+                   "confidence_path": str(ws.confidence_path(v.name, "photometric"))}
+            views_jobs.append((job, [views[s].name for s in v.sources]))
+            if not ws.depth_map_path(v.name, "photometric").exists():  # else resumed
+                jobs.append(job)
     write_json(ws.views_path, records)
-    bar = ctx.progress(len(jobs), "depth maps")
     computed_by = {}  # depth maps of this run per method (sgbm views without a close source: plane sweep)
     valid = {}  # share of each view's pixels with a depth
-    for job, result in ctx.executor.map_unordered(_depth_unit, jobs):
-        computed_by[result["method"]] = computed_by.get(result["method"], 0) + 1
-        valid[job["name"]] = result["valid"]
-        bar.update(1)
-        ctx.log.debug(f"[dense] {job['name']}: {result['method']}, {result['valid']:.0%} of its pixels "
-                      f"with a depth ({len(valid)}/{len(jobs)})")
-    bar.close()
+    _run_depth_units(ctx, jobs, "depth maps", computed_by, valid)
+    if geometric:  # every photometric map is written: the second pass reads them
+        second = []
+        for job, sources in views_jobs:
+            name = job["name"]
+            if ws.depth_map_path(name, "geometric").exists() or not ws.depth_map_path(name, "photometric").exists():
+                continue
+            second.append({**job, "initial_depth_path": job["depth_path"], "initial_normal_path": job["normal_path"],
+                           "source_depth_paths": [str(ws.depth_map_path(s, "photometric")) for s in sources],
+                           "depth_path": str(ws.depth_map_path(name, "geometric")),
+                           "normal_path": str(ws.normal_map_path(name, "geometric")),
+                           "confidence_path": str(ws.confidence_path(name, "geometric"))})
+        _run_depth_units(ctx, second, "geometric depth maps", computed_by, valid)
     for r in records:  # resumed views: read one at a time
         if r["name"] not in valid and ws.depth_map_path(r["name"]).exists():
             valid[r["name"]] = float((read_colmap_array(ws.depth_map_path(r["name"])) > 0).mean())
@@ -171,6 +191,19 @@ def run(ctx) -> dict:
             "mean_valid_fraction": round(float(np.mean(valid)), 3) if valid else 0.0,
             "computed_by": computed_by,
             "image_size": [records[0]["width"], records[0]["height"]] if records else None}
+
+
+def _run_depth_units(ctx, jobs: list[dict], label: str, computed_by: dict, valid: dict) -> None:
+    """Run depth units on the executor with a progress bar; count them per method in ``computed_by`` and
+    keep each view's share of pixels with a depth in ``valid`` (the latest pass's)."""
+    bar = ctx.progress(len(jobs), label)
+    for done, (job, result) in enumerate(ctx.executor.map_unordered(_depth_unit, jobs), 1):
+        computed_by[result["method"]] = computed_by.get(result["method"], 0) + 1
+        valid[job["name"]] = result["valid"]
+        bar.update(1)
+        ctx.log.debug(f"[dense] {job['name']}: {result['method']}, {result['valid']:.0%} of its pixels "
+                      f"with a depth ({done}/{len(jobs)})")
+    bar.close()
 
 
 class DepthViews(Sequence):
