@@ -258,23 +258,6 @@ def depth_shares(ws, scene: Path) -> dict[str, float]:
     return shares
 
 
-def mesh_accuracy(cloud_path: Path, mesh_path: Path, tolerances: list[float]) -> list[float]:
-    """Share of the cloud's points within each tolerance of the mesh's surface (exact point-to-triangle
-    distances): the street's GT points lie 3.3 cm apart (median), which caps an accuracy measured
-    against them at a few centimetres."""
-    import open3d as o3d
-
-    from recon.io.ply import read_point_cloud
-
-    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    points = read_point_cloud(cloud_path).points
-    distance = np.concatenate([scene.compute_distance(o3d.core.Tensor(points[k : k + 1_000_000].astype(np.float32)))
-                               .numpy() for k in range(0, len(points), 1_000_000)])
-    return [float((distance <= t).mean()) for t in tolerances]
-
-
 def score(name: str, label: str, ws, scene: Path, tmp: Path, tolerances: list[float]) -> None:
     """F1, accuracy and completeness of the fused cloud and of the mesh (sampled) against the scene's
     truth at ``tolerances`` (m), and the depth maps' share of good pixels."""
@@ -286,25 +269,26 @@ def score(name: str, label: str, ws, scene: Path, tmp: Path, tolerances: list[fl
     mesh = trimesh.load(ws.root / "mesh" / "mesh.ply", force="mesh")
     samples, _ = trimesh.sample.sample_surface(mesh, 500_000, seed=0)
     write_ply(tmp / f"{name}_mesh.ply", PointCloud(np.asarray(samples)))
-    for kind, path in (("fused", ws.root / "dense" / "fused.ply"), ("mesh", tmp / f"{name}_mesh.ply")):
-        out = tmp / f"{name}_{kind}.json"
+    def evaluate(path: Path, *options: str) -> dict:
+        out = tmp / f"{name}_{path.stem}.json"
         with open(out, "w") as handle:
             stdout, sys.stdout = sys.stdout, handle
             try:
-                cli(["eval", "cloud", str(path), "--gt", str(scene / "gt" / "points.ply"), "--align", "icp",
-                     "--cameras", str(ws.root), "--gt-cameras", str(scene / "gt" / "sparse"),
+                cli(["eval", "cloud", str(path), "--gt", str(scene / "gt" / "points.ply"), *options,
                      "--tolerances", ",".join(f"{t:.5g}" for t in tolerances), "--json"])
             finally:
                 sys.stdout = stdout
-        r = json.loads(out.read_text())
+        return json.loads(out.read_text())
+
+    for kind, path in (("fused", ws.root / "dense" / "fused.ply"), ("mesh", tmp / f"{name}_mesh.ply")):
+        r = evaluate(path, "--align", "icp", "--cameras", str(ws.root), "--gt-cameras", str(scene / "gt" / "sparse"))
         print(f"  {label} {kind}: " + "; ".join(
             f"@{t:.3g} m F1 {r['f1'][k]:.3f} (accuracy {r['accuracy'][k]:.3f}, completeness {r['completeness'][k]:.3f})"
             for k, t in enumerate(tolerances)), flush=True)
         if label.startswith("true poses"):  # in the scene's frame: accuracy to the exact mesh too
-            accuracy = mesh_accuracy(path, scene / "gt" / "mesh.ply", tolerances)
-            f1 = [2 * a * c / (a + c) if a + c else 0.0 for a, c in zip(accuracy, r["completeness"])]
+            r = evaluate(path, "--gt-surface", str(scene / "gt" / "mesh.ply"))
             print(f"  {label} {kind}, accuracy to the exact mesh (unaligned): " + "; ".join(
-                f"@{t:.3g} m {a:.3f} (F1 {f:.3f})" for t, a, f in zip(tolerances, accuracy, f1)), flush=True)
+                f"@{t:.3g} m {a:.3f} (F1 {f:.3f})" for t, a, f in zip(tolerances, r["accuracy"], r["f1"])), flush=True)
     shares = np.array(list(depth_shares(ws, scene).values()))
     print(f"  {label} depth maps: textured pixels within 1 % of the true depth per view: min {shares.min():.3f}, "
           f"median {np.median(shares):.3f}, {int((shares >= 0.8).sum())} of {len(shares)} views ≥ 0.8", flush=True)

@@ -45,6 +45,9 @@ def register(sub) -> None:
                        help="evaluate accuracy only on points within R of the GT (default: every point counts)")
     cloud.add_argument("--mesh-samples", type=int, default=1_000_000, metavar="N",
                        help="points sampled on a GT mesh (default %(default)s)")
+    cloud.add_argument("--gt-surface", type=Path, metavar="MESH",
+                       help="the GT's exact surface (a synthetic scene's gt/mesh.ply): accuracy is the distance "
+                            "to it, point to triangle, not to the nearest --gt point; completeness stays")
     cloud.add_argument("--errors-ply", type=Path, metavar="OUT.ply",
                        help="write the (aligned) reconstruction coloured by its distance to the GT")
     cloud.add_argument("--json", action="store_true", help="print one JSON object")
@@ -105,6 +108,12 @@ def cloud_command(args) -> int:
         path = read_only(path).fused_path
     rec = read_point_cloud(path)
     gt = read_point_cloud(args.gt, mesh_samples=args.mesh_samples)
+    surface = None
+    if args.gt_surface:
+        from recon.io.ply import read_mesh
+
+        mesh = read_mesh(args.gt_surface)
+        surface = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     points = rec.points
     transform = None
     if args.align == "icp":
@@ -123,7 +132,7 @@ def cloud_command(args) -> int:
         transform = registration.icp_sim3(points, gt.points, coarse, voxel=min(tolerances))
         points = registration.apply(transform, points)
     result = evaluate_cloud(points, gt.points, tolerances, voxel_size=args.voxel or min(tolerances),
-                            observed_radius=args.observed_radius)
+                            observed_radius=args.observed_radius, surface=surface)
     if args.errors_ply:
         write_ply(args.errors_ply, PointCloud(points, error_colors(result.rec_distances, max(tolerances)),
                                               scalars={"distance": result.rec_distances}))

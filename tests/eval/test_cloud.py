@@ -106,3 +106,29 @@ def test_bad_input_names_the_file(tmp_path, capsys):
     bad.write_text("not a ply")
     assert main(["eval", "cloud", str(bad), "--gt", str(bad)]) == 1
     assert "broken.ply" in capsys.readouterr().err
+
+
+def test_accuracy_to_the_exact_surface_is_not_capped_by_the_gt_spacing(tmp_path, capsys):
+    """Points on a square, GT points 4 cm apart on it: against the points, accuracy at 1 cm counts only
+    the points near one; against the square's two triangles, every point is on the surface (the CLI
+    with --gt-surface). Points 2 cm off the surface are inaccurate either way."""
+    import trimesh
+
+    gt = plane(0.04, size=0.48)
+    on = plane(0.004, size=0.48)
+    rng = np.random.default_rng(1)
+    off = on[rng.choice(len(on), len(on) // 10, replace=False)] + [0, 0, 0.02]
+    square = trimesh.Trimesh([[0, 0, 0], [0.48, 0, 0], [0.48, 0.48, 0], [0, 0.48, 0]], [[0, 1, 2], [0, 2, 3]])
+    points_only = evaluate_cloud(np.r_[on, off], gt, tolerances=(0.01,), voxel_size=None)
+    to_surface = evaluate_cloud(np.r_[on, off], gt, tolerances=(0.01,), voxel_size=None,
+                                surface=(square.vertices, square.faces))
+    share_on = len(on) / (len(on) + len(off))
+    assert points_only.accuracy[0] < 0.5 * share_on
+    assert to_surface.accuracy[0] == pytest.approx(share_on, abs=1e-9)
+    assert to_surface.completeness == points_only.completeness == [1.0]
+    write_ply(tmp_path / "rec.ply", PointCloud(np.r_[on, off]))
+    write_ply(tmp_path / "gt.ply", PointCloud(gt))
+    square.export(tmp_path / "surface.ply")
+    assert main(["eval", "cloud", str(tmp_path / "rec.ply"), "--gt", str(tmp_path / "gt.ply"), "--gt-surface",
+                 str(tmp_path / "surface.ply"), "--tolerances", "0.01", "--voxel", "0.001", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["accuracy"][0] == pytest.approx(share_on, abs=0.02)

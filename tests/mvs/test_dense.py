@@ -102,6 +102,41 @@ def test_depth_maps_with_true_cameras(synthetic_scene, method, good_fraction):
             assert (np.abs(depth - gt)[has] < 0.01 * gt[has]).mean() >= 0.9
 
 
+def test_geometric_pass_removes_depths_the_sources_contradict(synthetic_scene):
+    """PatchMatch's geometric pass, given the sources' true depth maps, keeps the photometric pass's good
+    pixels (within 1 % of the true depth) and has fewer wrong ones."""
+    from recon.mvs.patchmatch import PatchMatchOptions, patchmatch, patchmatch_geometric
+    from recon.synthetic.scenes import load_views
+
+    scene = synthetic_scene("object", 8)
+    views = load_views(scene)
+    gray = {v.name: cv2.imread(str(scene / "images" / v.name), cv2.IMREAD_GRAYSCALE).astype(np.float32) for v in views}
+    truth = {v.name: read_pfm(scene / "gt" / "depth" / (v.name[:-4] + ".pfm")) for v in views}
+    ref = views[3]
+    sources, source_depths = [], []
+    for src in (views[1], views[2], views[4], views[5]):
+        R_rel = src.R @ ref.R.T
+        sources.append((gray[src.name], src.K, R_rel, src.t - R_rel @ ref.t))
+        source_depths.append(np.where(np.isfinite(truth[src.name]), truth[src.name], 0).astype(np.float32))
+    gt = truth[ref.name]
+    depth_range = (0.8 * np.nanmin(np.where(np.isfinite(gt), gt, np.nan)), 1.2 * np.nanmax(np.where(np.isfinite(gt), gt, np.nan)))
+    options = PatchMatchOptions()
+    photometric, _, normals = patchmatch(gray[ref.name], ref.K, sources, depth_range, options)
+    geometric, confidence, _ = patchmatch_geometric(gray[ref.name], ref.K, sources, depth_range, options, photometric,
+                                                    normals, source_depths)
+    assert (confidence[np.isfinite(geometric)] >= options.min_ncc).all()
+
+    def shares(depth):
+        with np.errstate(invalid="ignore"):
+            close = np.abs(depth - gt) < 0.01 * gt
+        has = np.isfinite(depth) & np.isfinite(gt)
+        return (close & has).sum() / np.isfinite(gt).sum(), (has & ~close).sum() / has.sum()
+
+    (good_p, wrong_p), (good_g, wrong_g) = shares(photometric), shares(geometric)
+    assert good_g >= good_p - 0.005, (good_p, good_g)
+    assert wrong_g < 0.8 * wrong_p, (wrong_p, wrong_g)
+
+
 @pytest.fixture(scope="module")
 def dense_run(synthetic_scene, tmp_path_factory):
     """The whole pipeline on 8 views of the synthetic object (our own SfM poses)."""
