@@ -177,7 +177,7 @@ class DenseOptions:
     patch_iterations: int = option(2, "patchmatch: red-black iterations at full resolution", min=1)
     patch_levels: int = option(2, "patchmatch: resolution levels, coarse to fine (1: full resolution only)",
                                min=1, max=4)
-    geometric_iterations: int = option(2, "patchmatch: iterations of the geometric-consistency pass, from every "
+    geometric_iterations: int = option(0, "patchmatch: iterations of the geometric-consistency pass, from every "
                                        "view's photometric map (0: no such pass)", min=0)
     block_size: int = option(5, "sgbm: matching window (px, odd)", min=1)
     all_models: bool = option(True, "densify every SfM model of 3+ images, not only sparse/0")

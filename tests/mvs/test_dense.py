@@ -197,6 +197,37 @@ def test_tsdf_mesh_against_the_ground_truth(dense_run, tmp_path, capsys):
     assert scored["f1"][0] >= 0.85, scored
 
 
+def test_geometric_pass_in_the_pipeline_writes_the_maps_fusion_takes(dense_run, tmp_path):
+    """``dense.method = patchmatch`` with ``dense.geometric_iterations``: every view gets a photometric and
+    then a geometric map (COLMAP's names), fusion reads the geometric ones, and a rerun with the maps on
+    disk recomputes nothing. Run on a copy of the workspace, at 240 px."""
+    import shutil
+
+    from recon.config import load_options
+    from recon.pipeline import Context, run_pipeline
+    from recon.stages import dense
+    from recon.stages.dense import load_depth_views
+    from recon.workspace import Workspace
+
+    _, ws = dense_run
+    shutil.copytree(ws.root, tmp_path / "ws")
+    copy = Workspace(tmp_path / "ws")
+    options = load_options("default", ["dense.max_image_size=240", "dense.method=patchmatch",
+                                       "dense.geometric_iterations=1"])
+    summary = run_pipeline(Context(copy, options, logging.getLogger("test"), quiet=True), until="fusion")
+    counts = summary["stages"]["dense"]["counts"]
+    assert counts["computed_by"] == {"patchmatch": counts["views"], "patchmatch-geometric": counts["views"]}
+    names, views, _ = load_depth_views(copy)
+    for name, view in zip(names, views):
+        assert copy.map_kind(name) == "geometric" and copy.depth_map_path(name).name == f"{name}.geometric.bin"
+        stored = read_colmap_array(copy.depth_map_path(name))
+        assert np.array_equal(np.where(stored > 0, stored, np.inf), view.depth) and view.normals is not None
+        assert copy.depth_map_path(name, "photometric").exists() and copy.confidence_path(name).exists()
+    stamps = {p: p.stat().st_mtime_ns for p in (copy.dense_dir / "stereo").rglob("*.bin")}
+    dense.run(Context(copy, options, logging.getLogger("test"), quiet=True))
+    assert {p: p.stat().st_mtime_ns for p in (copy.dense_dir / "stereo").rglob("*.bin")} == stamps
+
+
 def test_exports_load(dense_run):
     import trimesh
 
