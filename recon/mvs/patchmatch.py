@@ -202,7 +202,7 @@ def _cost(x, y, depth, n0, n1, n2, Kinv, A, b, srcs, shapes, count, offsets, val
             if var_r > 1e-6 and var_s > 1e-6:
                 ncc = (sw * swrs - swr * sws) / np.sqrt(var_r * var_s)
                 cost = 1.0 - max(-1.0, min(1.0, ncc))
-        if cost < NO_COST and geo[3] > 0:
+        if geo is not None and cost < NO_COST:  # (compiled apart for geo None: no test in the photometric pass)
             cost += geo[3] * _reprojection_error(x, y, cx / cz, cy / cz, s, geo)
         costs[s] = cost
     # the mean of the best k seen
@@ -405,7 +405,7 @@ def _params(options: PatchMatchOptions) -> np.ndarray:
                      options.sigma_space, np.cos(np.radians(options.max_slant_deg)), options.seed], np.float64)
 
 
-_NO_GEOMETRY = (np.zeros((1, 1, 1), np.float32), np.zeros((1, 3, 3)), np.zeros((1, 3)), 0.0, 0.0)
+_NO_GEOMETRY = None  # the photometric pass's ``geo``
 
 
 def _result(depth, normal, cost, options):
