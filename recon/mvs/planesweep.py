@@ -122,8 +122,8 @@ def _add_source_cost(warped, top, ref, mean_r, half_over_r, radius, y0, best, se
     y0 … y0 + len(best) − 1, folded into the running smallest two per pixel (``best``, ``second``; set
     instead of folded when ``first``) and counted in ``seen`` where the source sees the pixel
     (``warped`` ≥ 0; elsewhere the cost is 1 and the sample counts as 0 in its neighbours' windows).
-    ``warped`` holds the reference rows from ``top`` on, those windows included. Window sums by rows
-    then columns, borders reflected."""
+    ``warped`` holds the reference rows from ``top`` on, those windows included. Window sums: running
+    sums down the columns (float64), then direct sums along the rows; borders reflected."""
     h, w = ref.shape
     size = 2 * radius + 1
     scale = np.float32(1.0 / (size * size))
