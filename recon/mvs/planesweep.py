@@ -236,9 +236,9 @@ def _sweep_family(ref, mean_r, std_r, Kr, K_ref, sources, normal, c_range, optio
     volume = np.empty((h, w, n), np.uint8)  # every plane's quantised cost, pixel-major for the aggregation
     half_over_r = np.float32(0.5) / (std_r + np.float32(1e-3))
     # H(1/c) = K_src (R_rel + t_rel nᵀ / c) K_ref⁻¹ = A + B / c for every plane at once
-    homographies = []
+    homographies, Kr_inv = [], np.linalg.inv(Kr)
     for _, K_src, R_rel, t_rel in sources:
-        Ks, Kr_inv = integer_centred(K_src), np.linalg.inv(Kr)
+        Ks = integer_centred(K_src)
         A, B = Ks @ R_rel @ Kr_inv, Ks @ np.outer(t_rel, normal) @ Kr_inv
         homographies.append(A[None] + inv[:, None, None] * B[None])
     radius = options.window // 2

@@ -154,17 +154,20 @@ def run(ctx) -> dict:
                 R_rel = src.R @ v.R.T
                 srcs.append({"image": str(image_dir / f"{Path(src.name).stem}.png"), "K": src.K.tolist(),
                              "R_rel": R_rel.tolist(), "t_rel": (src.t - R_rel @ v.t).tolist()})
-            slanted = [{"normal": n.tolist(), "range": list(r)}
-                       for n, r in slanted_planes(v, planes, points)]
+            resumed = ws.depth_map_path(v.name, "photometric").exists()
+            # the slanted planes and seeds serve only the photometric pass: not computed for a resumed view
+            slanted = [] if resumed else [{"normal": n.tolist(), "range": list(r)}
+                                          for n, r in slanted_planes(v, planes, points)]
+            seeds = _seeds(v, points) if opts.method == "patchmatch" and not resumed else []
             job = {"name": v.name, "image": str(image_dir / f"{Path(v.name).stem}.png"), "K": v.K.tolist(),
                    "sources": srcs, "depth_range": list(v.depth_range), "method": opts.method,
                    "planesweep": sweep, "slanted": slanted, "sgbm": {"block_size": opts.block_size},
-                   "patchmatch": patch, "seeds": _seeds(v, points) if opts.method == "patchmatch" else [],
+                   "patchmatch": patch, "seeds": seeds,
                    "normal_path": str(ws.normal_map_path(v.name, "photometric")),
                    "depth_path": str(ws.depth_map_path(v.name, "photometric")),
                    "confidence_path": str(ws.confidence_path(v.name, "photometric"))}
             views_jobs.append((job, [views[s].name for s in v.sources]))
-            if not ws.depth_map_path(v.name, "photometric").exists():  # else resumed
+            if not resumed:
                 jobs.append(job)
     write_json(ws.views_path, records)
     computed_by = {}  # depth maps of this run per method (sgbm views without a close source: plane sweep)
