@@ -150,6 +150,9 @@ class SfmOptions:
     refine_focal: bool = option(True, "refine focal lengths")
     refine_extra: bool = option(True, "refine distortion parameters")
     refine_principal_point: bool = option(True, "refine the principal point in the final bundle adjustment only ...")
+    max_principal_point_correlation: float = option(
+        0.99, "... but not a coordinate whose multiple correlation with the other intrinsics is above this",
+        min=0, max=1)
     max_principal_point_shift: float = option(0.05, "... and keep it only if it moved less than this × the image size",
                                               min=0)
     fix_intrinsics: bool = option(False, "keep the intrinsics fixed in bundle adjustment")

@@ -80,14 +80,28 @@ def _camera_columns(p: BAProblem, pose_col, intr_col, intr_k, n_c: int) -> np.nd
     return cols
 
 
-def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
-    """Run LM until the relative cost decrease is below ``function_tolerance``.
+@dataclass
+class _Layout:
+    """Where each unknown lives (see ``solve``) and the observation arrays the kernels take."""
 
-    Linearisation, the normal equations and the Schur complement are compiled loops
-    (``recon.sfm.ba_kernels``); the reduced camera system is solved by LAPACK."""
-    options = options or BAOptions()
-    t0 = time.perf_counter()
-    s2 = options.loss_scale**2
+    pose_col: np.ndarray  # (n_images,) first column of a variable image's pose, else -1
+    intr_col: np.ndarray  # (n_cameras,) first column of a camera's free intrinsics, else -1
+    intr_k: np.ndarray  # (n_cameras,) free intrinsics per camera
+    pt_col: np.ndarray  # (n_points,) index of a variable point, else -1
+    n_c: int  # camera-side unknowns
+    n_p: int  # variable points
+    maps: np.ndarray  # (n_cameras, 8, d - 6) padded free-parameter maps
+    oi: np.ndarray
+    op: np.ndarray
+    obs_xy: np.ndarray
+    image_camera: np.ndarray
+    obs_cols: np.ndarray  # (N, d) camera-side columns of each observation
+    obs_pt: np.ndarray  # (N,) variable point of each observation, or -1
+    point_obs: np.ndarray  # observations sorted by variable point
+    point_starts: np.ndarray  # (n_p + 1,) where each point's observations start in point_obs
+
+
+def _layout(p: BAProblem) -> _Layout:
     n_img, n_pt, n_cam = len(p.R), len(p.points), len(p.unified)
     var_pt = np.ones(n_pt, bool) if p.variable_points is None else p.variable_points
     # camera-side variable layout: 6 per variable image, k per camera with free intrinsics
@@ -106,8 +120,6 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
 
     oi = np.ascontiguousarray(p.obs_image, np.int64)
     op = np.ascontiguousarray(p.obs_point, np.int64)
-    obs_xy = np.ascontiguousarray(p.obs_xy, np.float64)
-    image_camera = np.ascontiguousarray(p.image_camera, np.int64)
     image_cols = _camera_columns(p, pose_col, intr_col, intr_k, n_c)
     d = image_cols.shape[1]
     maps = np.zeros((n_cam, 8, d - 6))
@@ -118,20 +130,71 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     point_obs = np.nonzero(obs_pt >= 0)[0]
     point_obs = point_obs[np.argsort(obs_pt[point_obs], kind="stable")]
     point_starts = np.searchsorted(obs_pt[point_obs], np.arange(n_p + 1))
-    pose_variable = pose_col >= 0
-    N = len(oi)
-    r, Jc, Jp = np.empty((N, 2)), np.empty((N, 2, d)), np.empty((N, 2, 3))
+    return _Layout(pose_col, intr_col, intr_k, pt_col, n_c, n_p, maps, oi, op,
+                   np.ascontiguousarray(p.obs_xy, np.float64), np.ascontiguousarray(p.image_camera, np.int64),
+                   obs_cols, obs_pt, point_obs, point_starts)
+
+
+def _linear_system(p: BAProblem, lay: _Layout, s2: float, buffers: tuple | None = None):
+    """Linearise at the current values: weighted residuals and the normal equations' blocks
+    (``buffers``: the residual and Jacobian arrays to fill, allocated when absent)."""
+    N, d = len(lay.oi), lay.obs_cols.shape[1]
+    r, Jc, Jp = buffers or (np.empty((N, 2)), np.empty((N, 2, d)), np.empty((N, 2, 3)))
+    linearize(p.R, p.t, p.points, p.unified, lay.maps, lay.oi, lay.op, lay.obs_xy, lay.image_camera,
+              lay.pose_col >= 0, s2, r, Jc, Jp)
+    return r, normal_equations(Jc, Jp, r, lay.obs_cols, lay.obs_pt, lay.n_c, lay.n_p)
+
+
+def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
+    """For each camera of ``cameras``, the multiple correlation of each of its free intrinsics
+    (``p.param_maps[c]``'s columns) with its other free intrinsics, in the covariance of the whole
+    problem's estimate linearised at the current values (the camera's block of the inverse reduced
+    system): near 1 where another parameter explains it as well — a principal point against the focal
+    length in a survey looking down at one tilt — so the data does not fix it."""
+    lay = _layout(p)
+    _, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, options.loss_scale**2)
+    lam = 1e-9  # the scale gauge leaves the system singular in one direction: damp it a little
+    while True:
+        S, _, _ = reduced_system(U, g_c, V, g_p, Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lay.n_c, lam)
+        try:
+            factor = cho_factor(S)
+            break
+        except np.linalg.LinAlgError:
+            lam *= 100
+    out = {}
+    for c in cameras:
+        cols = lay.intr_col[c] + np.arange(lay.intr_k[c])
+        unit = np.zeros((lay.n_c, len(cols)))
+        unit[cols, np.arange(len(cols))] = 1.0
+        cov = cho_solve(factor, unit)[cols]
+        r2 = 1.0 - 1.0 / (np.diag(cov) * np.diag(np.linalg.inv(cov)))
+        out[c] = np.sqrt(np.clip(r2, 0.0, 1.0))
+    return out
+
+
+def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
+    """Run LM until the relative cost decrease is below ``function_tolerance``.
+
+    Linearisation, the normal equations and the Schur complement are compiled loops
+    (``recon.sfm.ba_kernels``); the reduced camera system is solved by LAPACK."""
+    options = options or BAOptions()
+    t0 = time.perf_counter()
+    s2 = options.loss_scale**2
+    lay = _layout(p)
+    n_c = lay.n_c
+    obs_cols, point_obs, point_starts = lay.obs_cols, lay.point_obs, lay.point_starts
+    N, d = len(lay.oi), obs_cols.shape[1]
+    buffers = np.empty((N, 2)), np.empty((N, 2, d)), np.empty((N, 2, 3))
 
     def cost_now() -> float:
         return total_cost(p, options)
 
     cost = cost_now()
     report = BAReport(cost, cost, 0, 0.0, [cost])
-    layout = (pose_col, intr_col, intr_k, pt_col)
+    layout = (lay.pose_col, lay.intr_col, lay.intr_k, lay.pt_col)
     lam, nu = 1e-4, 2.0
     for iteration in range(options.max_iterations):
-        linearize(p.R, p.t, p.points, p.unified, maps, oi, op, obs_xy, image_camera, pose_variable, s2, r, Jc, Jp)
-        U, g_c, V, g_p, Wt = normal_equations(Jc, Jp, r, obs_cols, obs_pt, n_c, n_p)
+        _, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, s2, buffers)
         U_diag = np.maximum(np.diag(U)[:n_c], 1e-9)
         V_diag = np.maximum(np.einsum("nii->ni", V), 1e-9)
         g_cam = g_c[:n_c]

@@ -160,6 +160,29 @@ def _damped_inverse(V, lam):
 
 
 @njit(cache=True)
+def _shared_intrinsics_coupling(A, Z, W, pose, L, intr, k):
+    """A point's coupling terms of the intrinsics columns ``intr .. intr + k`` that all its ``L``
+    observations share, into ``A`` as ``reduced_system`` lays it out (S = A + Aᵀ): with
+    z = Σ_x Z_x and w = Σ_y W_y over the intrinsics columns, the rows intr × pose_y get zᵀ W_y (every
+    ordered pair at once) and intr × intr half of zᵀ w — O(L) where the pairs are O(L²)."""
+    z = np.zeros((3, k))
+    w = np.zeros((3, k))
+    for x in range(L):
+        for a in range(3):
+            for q in range(k):
+                z[a, q] += Z[x, a, 6 + q]
+                w[a, q] += W[x, a, 6 + q]
+    for q in range(k):
+        for s in range(k):
+            A[intr + q, intr + s] -= 0.5 * (z[0, q] * w[0, s] + z[1, q] * w[1, s] + z[2, q] * w[2, s])
+        for y in range(L):
+            if pose[y] < 0:
+                continue
+            for s in range(6):
+                A[intr + q, pose[y] + s] -= z[0, q] * W[y, 0, s] + z[1, q] * W[y, 1, s] + z[2, q] * W[y, 2, s]
+
+
+@njit(cache=True)
 def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, n_c, lam):
     """The damped reduced camera system S dc = rhs, S = U + λD − Σ_p W_p V_p⁻¹ W_pᵀ,
     rhs = −(g_c − Σ_p W_p V_p⁻¹ g_p); also V_p⁻¹ (damped). ``point_obs[point_starts[p]:
@@ -207,6 +230,11 @@ def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, n_c, l
                 Z[L, 1, q] = Vi[1, 0] * w0 + Vi[1, 1] * w1 + Vi[1, 2] * w2
                 Z[L, 2, q] = Vi[2, 0] * w0 + Vi[2, 1] * w1 + Vi[2, 2] * w2
             L += 1
+        shared = L > 0 and n_intr[0] > 0
+        for x in range(1, L):
+            shared = shared and intr[x] == intr[0] and n_intr[x] == n_intr[0]
+        if shared:  # one camera's intrinsics in every observation: its coupling sums over them first
+            _shared_intrinsics_coupling(A, Z, W, pose, L, intr[0], n_intr[0])
         for x in range(L):
             for y in range(x, L):
                 h = 0.5 if x == y else 1.0  # a diagonal block is symmetric: half of it, twice
@@ -217,9 +245,12 @@ def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, n_c, l
                         if pose[y] >= 0:
                             for s in range(6):
                                 A[row, pose[y] + s] -= z0 * W[y, 0, s] + z1 * W[y, 1, s] + z2 * W[y, 2, s]
-                        for s in range(n_intr[y]):
-                            A[row, intr[y] + s] -= (z0 * W[y, 0, 6 + s] + z1 * W[y, 1, 6 + s]
-                                                    + z2 * W[y, 2, 6 + s])
+                        if not shared:
+                            for s in range(n_intr[y]):
+                                A[row, intr[y] + s] -= (z0 * W[y, 0, 6 + s] + z1 * W[y, 1, 6 + s]
+                                                        + z2 * W[y, 2, 6 + s])
+                if shared:
+                    continue
                 for q in range(n_intr[x]):
                     z0, z1, z2 = h * Z[x, 0, 6 + q], h * Z[x, 1, 6 + q], h * Z[x, 2, 6 + q]
                     row = intr[x] + q

@@ -15,6 +15,7 @@ from functools import cached_property
 import cv2
 import numpy as np
 
+from recon.camera import CAMERA_MODELS, MODEL_NAMES
 from recon.camera.projection import (
     EXTRA_PARAMS,
     FOCAL_PARAMS,
@@ -24,7 +25,7 @@ from recon.camera.projection import (
 )
 from recon.config import SfmOptions
 from recon.io.database import TwoViewConfig
-from recon.sfm.ba import BAOptions, BAProblem, solve
+from recon.sfm.ba import BAOptions, BAProblem, intrinsics_correlation, solve
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import Tracks, build_tracks
 
@@ -95,8 +96,8 @@ class IncrementalMapper:
                 free |= EXTRA_PARAMS
         self.param_maps = [param_map(m, free) for m in data.camera_models]
         # the principal point is refined, if asked, only in the final bundle adjustment
-        self.final_maps = [param_map(m, free | ({"cx", "cy"} if options.refine_principal_point and free else set()))
-                           for m in data.camera_models]
+        self.final_free = free | ({"cx", "cy"} if options.refine_principal_point and free else set())
+        self.final_maps = [param_map(m, self.final_free) for m in data.camera_models]
         self.fixed_maps = [param_map(m, set()) for m in data.camera_models]
         self.failures: dict[int, str] = {}
         self.init_failure = ""  # why the last search found no initial pair
@@ -382,10 +383,9 @@ class IncrementalMapper:
         return self._triangulate(model, np.nonzero(~self._triangulated(model))[0])
 
     # --- bundle adjustment ----------------------------------------------------------------------
-    def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
-                       fixed: set[int], final: bool = False, last: bool | None = None) -> None:
-        """One BA of the model's images (``variable``: only those, a local BA); ``final`` frees the
-        principal point; ``last`` (default: ``final``) uses the final tolerance."""
+    def _problem(self, model: Model, variable: set[int] | None, fixed: set[int], maps: list[np.ndarray]):
+        """The BA problem of the model's images (``variable``: only those and the points they see) with
+        the intrinsics free as ``maps`` says; also its image and point ids. None without points."""
         images = sorted(model.R)
         img_index = np.full(self.n_images, -1)
         img_index[images] = np.arange(len(images))
@@ -401,17 +401,29 @@ class IncrementalMapper:
             keep = chosen[owner]
             rows, owner = rows[keep], renumber[owner[keep]]
         if not point_ids:
-            return
+            return None
         elements = self.tracks.flat[rows]
         oi, op, xy = img_index[elements[:, 0]], owner, self.data.pixels(elements)
         var = np.array([(variable is None or img in variable) and img not in fixed for img in images])
-        maps = self.final_maps if final else self.param_maps if refine_intrinsics else self.fixed_maps
         problem = BAProblem(
             R=np.stack([model.R[i] for i in images]), t=np.stack([model.t[i] for i in images]),
             points=np.stack([model.points[p] for p in point_ids]), unified=model.unified,
             param_maps=maps, obs_image=oi, obs_point=op, obs_xy=xy,
             image_camera=self.data.image_camera[images], variable_images=var,
         )
+        return problem, images, point_ids
+
+    def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
+                       fixed: set[int], final: bool = False, last: bool | None = None,
+                       maps: list[np.ndarray] | None = None) -> None:
+        """One BA of the model's images (``variable``: only those, a local BA); ``final`` frees the
+        principal point (``maps``: as given instead); ``last`` (default: ``final``) uses the final
+        tolerance."""
+        maps = maps or (self.final_maps if final else self.param_maps if refine_intrinsics else self.fixed_maps)
+        built = self._problem(model, variable, fixed, maps)
+        if built is None:
+            return
+        problem, images, point_ids = built
         if variable is not None:  # local: a few iterations, the global ones finish the job
             ba = BAOptions(self.opt.growth_ba_loss_scale, self.opt.local_ba_max_iterations, 1e-4)
         else:
@@ -563,13 +575,15 @@ class IncrementalMapper:
         self._final_bundle_adjustment(model, fixed)
 
     def _final_bundle_adjustment(self, model: Model, fixed: set[int]) -> None:
-        """Global BA with the principal point free, kept only where the principal point stays within
-        ``max_principal_point_shift`` of the image size — else the BA is redone with it fixed. (The
-        temple's true principal point is 3 % off centre and found; a drift far beyond what real
-        cameras have means it was not observable.)"""
+        """Global BA at the final loss and tolerance, with the principal point free (if asked) for the
+        cameras whose principal point the data determines (``_final_maps``), and kept only where it
+        stays within ``max_principal_point_shift`` of the image size — else the BA is redone with it
+        fixed. (The temple's true principal point is 3 % off centre and found; a drift far beyond what
+        real cameras have means it was not observable.)"""
+        maps = self._final_maps(model, fixed)
         before = (model.unified.copy(), dict(model.R), dict(model.t), dict(model.points),
                   {p: a.copy() for p, a in model.active.items()})
-        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, final=True)
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, final=True, maps=maps)
         size = 2 * before[0][:, 2:4].max(axis=1)  # the image size, about twice the initial principal point
         shift = np.linalg.norm(model.unified[:, 2:4] - before[0][:, 2:4], axis=1)
         if np.all(shift <= self.opt.max_principal_point_shift * size):
@@ -577,6 +591,32 @@ class IncrementalMapper:
         self.log.info(f"[sfm] principal point moved {shift.max():.1f} px: kept fixed in the final BA")
         model.unified, model.R, model.t, model.points, model.active = before
         self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, last=True)
+
+    def _final_maps(self, model: Model, fixed: set[int]) -> list[np.ndarray]:
+        """The final BA's free intrinsics: ``final_maps``, but a principal-point coordinate whose
+        multiple correlation with the camera's other intrinsics exceeds ``max_principal_point_correlation``
+        (``recon.sfm.ba.intrinsics_correlation``) stays fixed. Looking down at a survey from one tilt,
+        the principal point's coordinate along the tilt and the focal length fit the images almost
+        equally well (correlation 0.9999; on the real sets 0.45 at most, around a ring at one height
+        0.98): freed, it drifts."""
+        if not {"cx", "cy"} <= self.final_free:
+            return self.final_maps
+        cameras = sorted(set(self.data.image_camera[list(model.R)].tolist()))
+        problem, _, _ = self._problem(model, None, fixed, self.final_maps)
+        correlation = intrinsics_correlation(problem, BAOptions(self.opt.ba_loss_scale), cameras)
+        maps, held = list(self.final_maps), []
+        for c in cameras:
+            model_id = self.data.camera_models[c]
+            names = [n for n in CAMERA_MODELS[MODEL_NAMES[model_id]][1] if n in self.final_free]
+            weak = {n for n, r in zip(names, correlation[c]) if n in ("cx", "cy")
+                    and r > self.opt.max_principal_point_correlation}
+            if weak:
+                maps[c] = param_map(model_id, self.final_free - weak)
+                held.append(f"{'/'.join(sorted(weak))} of camera {c + 1} ({correlation[c].max():.4f})")
+        if held:
+            listed = ", ".join(held) if len(held) <= 3 else f"{len(held)} cameras, e.g. {held[0]}"
+            self.log.info(f"[sfm] principal point kept fixed where the other intrinsics explain it: {listed}")
+        return maps
 
     def _local_window(self, model: Model, image: int) -> set[int]:
         """The new image and the registered images sharing most triangulated points with it."""

@@ -9,7 +9,10 @@ beside a wall of one repeated brick pattern, on textured ground; a ring of 24 vi
 (the object's mesh seen from three rings at 12°, 30° and 52° elevation, a third of the views on
 each: a capture whose rings look alike only within themselves) and ``street`` (façades of varied set-back
 and height on both sides of a street, a curved tower among them, seen by 20 views walking down it and
-looking 30° to the left and right in turn: grazing façades and far ground). Rendering casts one ray per sub-pixel
+looking 30° to the left and right in turn: grazing façades and far ground) and ``aerial`` (a drone
+survey: a serpentine grid of views 8 m apart, 40 m over rolling terrain with buildings of 3–15 m,
+looking down and 10° forward along the flight line, 100 views by default and any number up to the
+hundreds of a real survey; the terrain grows with the grid). Rendering casts one ray per sub-pixel
 (Open3D's CPU ray caster), 2×2 super-sampled for the colour; the depth is the exact z-depth of the ray
 through each pixel centre.
 
@@ -33,9 +36,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
-SCENES = ("object", "building", "texture", "rings", "street")
-DEFAULT_VIEWS = {"object": 24, "building": 14, "texture": 24, "rings": 150, "street": 20}
+SCENES = ("object", "building", "texture", "rings", "street", "aerial")
+DEFAULT_VIEWS = {"object": 24, "building": 14, "texture": 24, "rings": 150, "street": 20, "aerial": 100}
 RING_ELEVATIONS_DEG = (12.0, 30.0, 52.0)
 DEFAULT_SEED = 7
 LIGHT = np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])
@@ -85,8 +89,9 @@ def _subdivide(mesh, max_edge: float):
         mesh = mesh.subdivide_midpoint(1)
 
 
-def build_mesh(name: str):
-    """The scene's triangle mesh (Open3D legacy), metres, z up, ground at z = 0."""
+def build_mesh(name: str, views: int | None = None):
+    """The scene's triangle mesh (Open3D legacy), metres, z up, ground at z = 0 (the aerial scene's
+    terrain rolls ±2 m about it and covers the footprints of its ``views`` cameras)."""
     import open3d as o3d
 
     if name in ("object", "rings"):
@@ -119,6 +124,10 @@ def build_mesh(name: str):
         tower = o3d.geometry.TriangleMesh.create_cylinder(1.4, 10.0, resolution=48)  # a curved façade
         tower.translate((3.0, 5.4, 5.0))
         parts += [tower, _box((1.2, 1.2, 0.9), (-4.0, -3.6, 0.45)), _box((2.4, 0.8, 1.1), (6.0, 3.9, 0.55))]
+    elif name == "aerial":
+        centres = aerial_centres(views or DEFAULT_VIEWS[name])
+        lo, hi = centres[:, :2].min(0) - AERIAL_MARGIN, centres[:, :2].max(0) + AERIAL_MARGIN
+        parts = [_terrain(lo, hi)] + _buildings(lo, hi)
     else:
         raise ValueError(f"unknown synthetic scene {name!r}; choose from {', '.join(SCENES)}")
     mesh = o3d.geometry.TriangleMesh()
@@ -131,6 +140,59 @@ def build_mesh(name: str):
 # the street's blocks along each side, from x = −18 m: (width, set back from y = ±5 m, height), metres
 STREET_BLOCKS = ((4.0, 0.0, 6.0), (5.0, 0.8, 8.5), (3.5, 0.3, 5.0), (6.0, 1.2, 9.0), (4.5, 0.0, 7.0),
                  (5.0, 0.6, 6.0), (4.0, 0.2, 8.0), (4.0, 1.0, 5.5))
+
+# the aerial survey: altitude and grid spacing (m), forward tilt of the camera (degrees), terrain margin
+# around the grid (m: beyond the widest footprint, 24 m to the side at 40 m) and building lots (m)
+AERIAL_ALTITUDE, AERIAL_SPACING, AERIAL_TILT_DEG, AERIAL_MARGIN, AERIAL_LOT = 40.0, 8.0, 10.0, 36.0, 16.0
+
+
+def terrain_height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Height of the aerial scene's terrain (m) at ground coordinates x, y (m)."""
+    return 2.0 * np.sin(x / 23.0) * np.cos(y / 31.0) + 0.6 * np.sin(x / 7.3 + 1.0) * np.sin(y / 9.1)
+
+
+def _terrain(lo, hi, step: float = 1.0):
+    """A height-field mesh over the rectangle lo–hi, ``step`` metres between vertices."""
+    import open3d as o3d
+
+    xs = np.arange(lo[0], hi[0] + step / 2, step)
+    ys = np.arange(lo[1], hi[1] + step / 2, step)
+    X, Y = np.meshgrid(xs, ys)
+    vertices = np.c_[X.ravel(), Y.ravel(), terrain_height(X, Y).ravel()]
+    idx = np.arange(len(vertices)).reshape(len(ys), len(xs))
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    triangles = np.r_[np.c_[a, b, c], np.c_[a, c, d]]  # counter-clockwise seen from above
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+
+
+def _buildings(lo, hi) -> list:
+    """Boxes on lots of AERIAL_LOT metres: about 60 % of the lots built, 5–11 m wide, 3–15 m high, turned
+    by up to 45°, sunk 1 m below the terrain's lowest point under them. A lot's building depends only on
+    the lot, so a bigger survey contains a smaller one's."""
+    out = []
+    for i in range(int(np.floor(lo[0] / AERIAL_LOT)), int(np.ceil(hi[0] / AERIAL_LOT))):
+        for j in range(int(np.floor(lo[1] / AERIAL_LOT)), int(np.ceil(hi[1] / AERIAL_LOT))):
+            rng = np.random.default_rng([i + 10_000, j + 10_000])
+            if rng.random() > 0.6:
+                continue
+            w, d, h = rng.uniform(5, 11), rng.uniform(5, 11), rng.uniform(3, 15)
+            cx, cy = (np.array([i, j]) + 0.5 + rng.uniform(-0.12, 0.12, 2)) * AERIAL_LOT
+            corners = np.array([[sx * w / 2, sy * d / 2] for sx in (-1, 1) for sy in (-1, 1)])
+            base = terrain_height(cx + corners[:, 0], cy + corners[:, 1]).min() - 1.0
+            box = _box((w, d, h + 1.0), (0, 0, 0))
+            yaw = rng.uniform(-np.pi / 4, np.pi / 4)
+            box.rotate(np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]), (0, 0, 0))
+            box.translate((cx, cy, base + (h + 1.0) / 2))
+            out.append(box)
+    return out
+
+
+def aerial_centres(n: int) -> np.ndarray:
+    """Camera centres (n×3, m) of the aerial survey: rows AERIAL_SPACING apart, flown back and forth."""
+    cols = int(np.ceil(np.sqrt(n)))
+    grid = [(r, c if r % 2 == 0 else cols - 1 - c) for r in range(-(-n // cols)) for c in range(cols)][:n]
+    return np.array([[c * AERIAL_SPACING, r * AERIAL_SPACING, AERIAL_ALTITUDE] for r, c in grid], float)
+
 
 # the texture scene's parts: (size, centre), metres
 TEXTURELESS_BLOCK = ((0.9, 0.7, 0.6), (-0.45, 0.3, 0.3))
@@ -158,6 +220,15 @@ def cameras(name: str, width: int = 640, height: int = 480, views: int | None = 
             e = np.deg2rad(RING_ELEVATIONS_DEG[ring])
             c = (2.8 * np.cos(e) * np.cos(a), 2.8 * np.cos(e) * np.sin(a), 0.4 + 2.8 * np.sin(e))
             R, t = look_at(c, (0, 0, 0.4))
+        elif name == "aerial":  # along the row's flight line, looking down and AERIAL_TILT_DEG forward
+            c = aerial_centres(n)[i]
+            forward = np.array([1.0 if round(c[1] / AERIAL_SPACING) % 2 == 0 else -1.0, 0, 0])
+            tilt = np.radians(AERIAL_TILT_DEG)
+            z = np.cos(tilt) * np.array([0, 0, -1.0]) + np.sin(tilt) * forward
+            x = np.cross(z, forward)
+            x /= np.linalg.norm(x)
+            R = np.stack([x, np.cross(z, x), z])
+            t = -R @ c
         elif name == "street":  # walking down the street, looking 30° to the left and right in turn
             x = -8.0 + 16.0 * i / max(n - 1, 1)
             yaw = np.deg2rad(30.0 if i % 2 == 0 else -30.0)
@@ -178,25 +249,35 @@ def value_noise(points: np.ndarray, frequency: float, table: np.ndarray) -> np.n
     base = np.floor(p).astype(np.int64)
     w = (p - base).astype(np.float32)
     w = w * w * (3 - 2 * w)
-    hx = base[:, 0] * 73856093, base[:, 1] * 19349663, base[:, 2] * 83492791
-    step = (73856093, 19349663, 83492791)
     out = np.zeros((len(points), table.shape[1]), np.float32)
-    mask = len(table) - 1
-    for dx in (0, 1):
-        wx = w[:, 0] if dx else 1 - w[:, 0]
-        for dy in (0, 1):
-            wxy = wx * (w[:, 1] if dy else 1 - w[:, 1])
-            hxy = (hx[0] + dx * step[0]) ^ (hx[1] + dy * step[1])
-            for dz in (0, 1):
-                weight = wxy * (w[:, 2] if dz else 1 - w[:, 2])
-                out += weight[:, None] * table[(hxy ^ (hx[2] + dz * step[2])) & mask]
+    _accumulate_corners(base, w, table, out)
     return out
+
+
+@njit(cache=True)
+def _accumulate_corners(base, w, table, out):
+    """out[i] = Σ over the 8 lattice corners of cell ``base[i]`` of trilinear weight × table[hash(corner)]."""
+    mask = len(table) - 1
+    one = np.float32(1)
+    for i in range(len(base)):
+        hx, hy, hz = base[i, 0] * 73856093, base[i, 1] * 19349663, base[i, 2] * 83492791
+        for dx in range(2):
+            wx = w[i, 0] if dx else one - w[i, 0]
+            for dy in range(2):
+                wxy = wx * (w[i, 1] if dy else one - w[i, 1])
+                hxy = (hx + dx * 73856093) ^ (hy + dy * 19349663)
+                for dz in range(2):
+                    weight = wxy * (w[i, 2] if dz else one - w[i, 2])
+                    row = (hxy ^ (hz + dz * 83492791)) & mask
+                    for c in range(out.shape[1]):
+                        out[i, c] += weight * table[row, c]
 
 
 def scene_albedo(name: str, points: np.ndarray, seed: int = DEFAULT_SEED) -> np.ndarray:
     """RGB albedo in [0, 1] of surface points of scene ``name``: the noise everywhere, but in the texture
-    scene a uniform grey block and a wall of identical bricks (0.2 × 0.1 m, light mortar)."""
-    rgb = albedo(points, seed)
+    scene a uniform grey block and a wall of identical bricks (0.2 × 0.1 m, light mortar), and in the
+    aerial scene, seen from 40 m, noise cells 2.5 m wide and more rather than 33 cm."""
+    rgb = albedo(points, seed, base_frequency=0.4 if name == "aerial" else 3.0)
     if name == "texture":
         def inside(part, margin=1e-3):
             size, centre = (np.asarray(v, float) for v in part)
@@ -302,7 +383,7 @@ def write_scene(name: str, out: Path, width: int = 640, height: int = 480, n_vie
     from recon.io.ply import PointCloud, write_mesh, write_ply
 
     out = Path(out)
-    mesh = build_mesh(name)
+    mesh = build_mesh(name, views)
     views = cameras(name, width, height, views)[:n_views]
     scene = _ray_scene(mesh)
     (out / "images").mkdir(parents=True, exist_ok=True)

@@ -10,7 +10,8 @@ from recon.camera.projection import param_map, project, to_unified
 from recon.config import SfmOptions
 from recon.eval.poses import evaluate_poses, pose_auc, umeyama
 from recon.io.database import TwoViewGeometry
-from recon.sfm.ba import BAProblem, solve
+from recon.sfm.ba import BAOptions, BAProblem, _layout, _linear_system, intrinsics_correlation, solve
+from recon.sfm.ba_kernels import reduced_system
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import build_tracks
@@ -101,6 +102,65 @@ def test_bundle_adjustment_converges_with_noise_and_outliers():
                         np.stack([-r.T @ tt for r, tt in zip(R, t)]))
     rot_err = [np.degrees(np.linalg.norm(Rotation.from_matrix(a.T @ b).as_rotvec())) for a, b in zip(problem.R, R)]
     assert max(rot_err) < 0.1
+
+
+@pytest.mark.parametrize("cameras", [1, 2])
+def test_reduced_system_is_the_schur_complement_of_the_normal_equations(cameras):
+    """Against the dense normal equations: one camera shared by every observation (its coupling
+    summed per point) and two cameras in turn (observation by observation); image 0 fixed."""
+    X, R, t, unified = ring_scene(6, 200)
+    oi, op, xy = observe(X, R, t, unified, keep=0.9)
+    image_camera = np.arange(6) % cameras
+    var = np.ones(6, bool)
+    var[0] = False
+    p = BAProblem(R.copy(), t.copy(), X + 0.01, np.repeat(unified[None], cameras, 0),
+                  [param_map(2, {"f", "cx", "cy", "k"})] * cameras, oi, op, xy, image_camera, var)
+    lay = _layout(p)
+    r, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, 1.0)
+    lam = 1e-3
+    S, rhs, _ = reduced_system(U, g_c, V, g_p, Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lay.n_c, lam)
+    # the dense Jacobian of the same residuals: camera-side columns, then 3 per point
+    N, n_c, n_p = len(oi), lay.n_c, lay.n_p
+    _, Jc, Jp = np.empty((N, 2)), np.empty((N, 2, lay.obs_cols.shape[1])), np.empty((N, 2, 3))
+    from recon.sfm.ba_kernels import linearize
+    linearize(p.R, p.t, p.points, p.unified, lay.maps, lay.oi, lay.op, lay.obs_xy, lay.image_camera,
+              lay.pose_col >= 0, 1.0, np.empty((N, 2)), Jc, Jp)
+    J = np.zeros((2 * N, n_c + 1 + 3 * n_p))
+    for n in range(N):
+        for row in range(2):
+            np.add.at(J[2 * n + row], lay.obs_cols[n], Jc[n, row])
+            J[2 * n + row, n_c + 1 + 3 * op[n]: n_c + 4 + 3 * op[n]] = Jp[n, row]
+    J = np.delete(J, n_c, axis=1)  # the discarded slot of fixed columns
+    H, g = J.T @ J, J.T @ r.ravel()
+    H[np.diag_indices_from(H)] += lam * np.maximum(np.diag(H), 1e-9)
+    A, B, C = H[:n_c, :n_c], H[:n_c, n_c:], H[n_c:, n_c:]
+    Cinv = np.linalg.inv(C)
+    np.testing.assert_allclose(S, A - B @ Cinv @ B.T, rtol=1e-9, atol=1e-9 * np.abs(A).max())
+    np.testing.assert_allclose(rhs, -(g[:n_c] - B @ Cinv @ g[n_c:]), rtol=1e-9, atol=1e-9 * np.abs(g).max())
+
+
+def test_principal_point_held_where_the_focal_length_explains_it():
+    """A survey looking down at one tilt: the principal point's coordinate along the tilt is explained
+    by the focal length (it would drift), and the mapper keeps it fixed; around a ring it is not."""
+    from recon.synthetic.tracks import aerial_input
+
+    data, R, t = aerial_input(25, points=6000)
+    result = IncrementalMapper(data, SfmOptions()).run()
+    model = result.models[0]
+    assert len(model.R) == 25
+    assert model.unified[0, 3] == 240.0 and model.unified[0, 2] != 320.0  # cy held, cx refined
+    assert abs(model.unified[0, 0] - 600) < 1.0
+    metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, {i: (R[i], t[i]) for i in range(25)})
+    assert metrics["rot_err_deg_median"] < 0.05
+
+    X, R, t, unified = ring_scene()
+    oi, op, xy = observe(X, R, t, unified)
+    var = np.ones(len(R), bool)
+    var[0] = False
+    ring = BAProblem(R.copy(), t.copy(), X.copy(), unified[None].copy(), [param_map(2, {"f", "cx", "cy", "k"})],
+                     oi, op, xy, np.zeros(len(R), int), var)
+    correlation = intrinsics_correlation(ring, BAOptions(0.3), [0])[0]  # f, cx, cy, k
+    assert np.all(correlation[1:3] < SfmOptions().max_principal_point_correlation)
 
 
 def _synthetic_input(seed=0):
