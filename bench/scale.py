@@ -3,6 +3,7 @@
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
     python bench/scale.py --sequence N [--cluster-size C]   (cluster-split SfM only; default 200, 50)
     python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial] [--sides S1,S2]   (mapping time by N)
+    python bench/scale.py --end-to-end N [--scene-dir DIR]   (rendered aerial survey: features → sparse)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
 executor and worker count, and the speed-up over one local worker; then the cluster-split SfM
@@ -18,6 +19,13 @@ over N ≥ 100) and our time over COLMAP's incremental one. One local worker run
 and is held to one thread here (OpenCV would otherwise use every core), so the ratio is one core
 against two. Each configuration runs in a fresh Python process from a fresh workspace; the sparse
 model for the dense stage is computed once and copied.
+
+``--end-to-end N``: the rendered aerial survey (``recon synth DIR --scene aerial --views N --size
+1024x768``, rendered into DIR unless it holds the scene already) through ``recon run --until sfm``
+(default preset, all cores) in a fresh workspace: wall time and peak memory of each stage (the
+driver's and its workers'), models and images registered, AUC@1/5/10 against the true cameras; then
+COLMAP's incremental mapper on the run's own database (same features and matches), its mapping time
+over our sfm stage's, and its accuracy.
 """
 
 from __future__ import annotations
@@ -193,7 +201,60 @@ def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES) 
             print(f"growth exponent of {side} mapping time, N = {large[0]}..{large[-1]}: {slope:.2f}")
 
 
+def end_to_end(n_views: int, scene_dir: Path) -> None:
+    """The rendered aerial survey through features → sparse model (module docstring)."""
+    import pycolmap
+
+    from recon.eval.poses import evaluate_poses, poses_of
+
+    if not (scene_dir / "scene.json").exists():
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "recon", "synth", str(scene_dir), "--scene", "aerial", "--views",
+                        str(n_views), "--size", "1024x768"], check=True, capture_output=True)
+        print(f"rendered {n_views} views into {scene_dir} in {time.perf_counter() - t0:.0f} s (not counted)")
+    gt = poses_of(pycolmap.Reconstruction(str(scene_dir / "gt" / "sparse")))
+    with tempfile.TemporaryDirectory() as tmp:
+        ws = Path(tmp) / "ws"
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "recon", "run", str(scene_dir / "images"), "-o", str(ws), "--until",
+                        "sfm", "--quiet"], check=True)
+        wall = time.perf_counter() - t0
+        stages = json.loads((ws / "summary.json").read_text())["stages"]
+        print(f"aerial survey, {len(gt)} views of 1024x768: recon run --until sfm, {wall:.0f} s in all")
+        print(f"{'stage':<10} {'wall s':>8} {'driver MiB':>10} {'workers MiB':>11}")
+        for name in ("ingest", "features", "pairs", "matches", "geometry", "sfm"):
+            st = stages[name]
+            print(f"{name:<10} {st['wall_s']:>8.1f} {st['peak_rss_mb']:>10.0f} {st['workers_peak_rss_mb']:>11.0f}")
+        sfm = stages["sfm"]["counts"]
+        ours = poses_of(pycolmap.Reconstruction(str(ws / "sparse" / "0")))
+        m = evaluate_poses(ours, gt)
+        print(f"recon: {sfm['models']} model(s), {len(ours)}/{len(gt)} registered in the largest; AUC@1/5/10 "
+              f"{m['auc1']:.1f} / {m['auc5']:.1f} / {m['auc10']:.1f}, median rotation error "
+              f"{m['rot_err_deg_median']:.4f}°")
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        database = Path(tmp) / "colmap.db"
+        shutil.copy(ws / "database.db", database)
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+            run = pool.submit(map_side, "colmap", str(database), str(Path(tmp) / "colmap")).result()
+        m = evaluate_poses(run["poses"], gt) if len(run["poses"]) >= 3 else None
+        print(f"COLMAP's incremental mapper on the same database: {run['wall_s']:.1f} s, peak {run['peak_rss_mb']:.0f} "
+              f"MiB, {len(run['poses'])}/{len(gt)} registered"
+              + (f"; AUC@1/5/10 {m['auc1']:.1f} / {m['auc5']:.1f} / {m['auc10']:.1f}, median rotation error "
+                 f"{m['rot_err_deg_median']:.4f}°" if m else ""))
+        print(f"our sfm stage over COLMAP's mapping: {stages['sfm']['wall_s'] / run['wall_s']:.2f}")
+
+
 def main() -> int:
+    if sys.argv[1:2] == ["--end-to-end"]:
+        n = int(sys.argv[2]) if len(sys.argv) > 2 and not sys.argv[2].startswith("--") else 400
+        if "--scene-dir" in sys.argv:
+            end_to_end(n, Path(sys.argv[sys.argv.index("--scene-dir") + 1]))
+        else:
+            with tempfile.TemporaryDirectory() as tmp:
+                end_to_end(n, Path(tmp) / "aerial")
+        return 0
     if sys.argv[1:2] == ["--mapping"]:
         sizes = sys.argv[2] if len(sys.argv) > 2 and not sys.argv[2].startswith("--") else "50,100,200,400"
         scene = sys.argv[sys.argv.index("--scene") + 1] if "--scene" in sys.argv else "sequence"

@@ -20,7 +20,8 @@ def register(sub) -> None:
                      help="object: boxes, a sphere and a cylinder on textured ground; building: a house seen "
                           "along an arc; texture: a textureless block beside a wall of repeated bricks; "
                           "rings: the object from three rings at 12, 30 and 52 degrees elevation; "
-                          "street: façades on both sides of a street, seen walking down it "
+                          "street: façades on both sides of a street, seen walking down it; "
+                          "aerial: a drone survey, a serpentine grid of views 40 m over terrain with buildings "
                           "(default %(default)s)")
     syn.add_argument("--views", type=int, metavar="N",
                      help="views spread along the scene's path (default: " + ", ".join(

@@ -602,17 +602,19 @@ class IncrementalMapper:
         if not {"cx", "cy"} <= self.final_free:
             return self.final_maps
         cameras = sorted(set(self.data.image_camera[list(model.R)].tolist()))
-        problem, _, _ = self._problem(model, None, fixed, self.final_maps)
-        correlation = intrinsics_correlation(problem, BAOptions(self.opt.ba_loss_scale), cameras)
+        built = self._problem(model, None, fixed, self.final_maps)
+        if built is None:
+            return self.final_maps
+        correlation = intrinsics_correlation(built[0], BAOptions(self.opt.ba_loss_scale), cameras)
         maps, held = list(self.final_maps), []
         for c in cameras:
             model_id = self.data.camera_models[c]
             names = [n for n in CAMERA_MODELS[MODEL_NAMES[model_id]][1] if n in self.final_free]
-            weak = {n for n, r in zip(names, correlation[c]) if n in ("cx", "cy")
+            weak = {n: r for n, r in zip(names, correlation[c]) if n in ("cx", "cy")
                     and r > self.opt.max_principal_point_correlation}
             if weak:
-                maps[c] = param_map(model_id, self.final_free - weak)
-                held.append(f"{'/'.join(sorted(weak))} of camera {c + 1} ({correlation[c].max():.4f})")
+                maps[c] = param_map(model_id, self.final_free - set(weak))
+                held.append(", ".join(f"{n} of camera {c + 1} ({r:.4f})" for n, r in sorted(weak.items())))
         if held:
             listed = ", ".join(held) if len(held) <= 3 else f"{len(held)} cameras, e.g. {held[0]}"
             self.log.info(f"[sfm] principal point kept fixed where the other intrinsics explain it: {listed}")

@@ -162,3 +162,25 @@ def test_street_cameras_walk_down_the_street_looking_left_and_right_in_turn():
     mesh = build_mesh("street")
     lo, hi = mesh.get_min_bound(), mesh.get_max_bound()
     assert hi[0] - lo[0] == pytest.approx(40.0) and hi[2] == pytest.approx(10.0)  # the ground, the tower's top
+
+
+def test_aerial_survey_flies_a_serpentine_grid_over_terrain_that_fills_every_view():
+    from recon.synthetic.scenes import (AERIAL_ALTITUDE, AERIAL_SPACING, AERIAL_TILT_DEG, _ray_scene, build_mesh,
+                                        cameras, render)
+
+    views = cameras("aerial", 64, 48, views=12)
+    centres = np.array([v.center for v in views])
+    assert np.allclose(centres[:, 2], AERIAL_ALTITUDE)
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    assert np.allclose(steps, AERIAL_SPACING)  # along a row, then one row up, and back
+    assert centres[3, 0] == centres[4, 0] and centres[4, 1] - centres[3, 1] == pytest.approx(AERIAL_SPACING)
+    for v in views:
+        axis = v.R[2]  # down, and tilted forward along the row's direction of flight
+        assert np.degrees(np.arccos(-axis[2])) == pytest.approx(AERIAL_TILT_DEG)
+    assert views[0].R[2][0] > 0 > views[4].R[2][0]
+    scene = _ray_scene(build_mesh("aerial", 12))
+    for v in (views[0], views[-1]):
+        rgb, depth = render(scene, v, name="aerial")
+        assert np.isfinite(depth).all()  # terrain under every pixel: no sky
+        assert 20 < depth.min() and depth.max() < AERIAL_ALTITUDE + 10  # roofs up to 15 m, terrain ±2.6 m
+        assert rgb.std() > 20  # textured
