@@ -1,7 +1,7 @@
 """Bundle adjustment: sparse Levenberg–Marquardt with analytic Jacobians and the Schur complement.
 
 Unknowns: image poses ``cam_from_world`` (R, t; updated as R ← exp([δθ]) R, t ← exp([δθ]) t + δt),
-3D points, and per camera the free intrinsics (focal, optionally distortion; principal point fixed).
+3D points, and per camera the free intrinsics (``param_maps``: focal, distortion, principal point).
 Residuals are reprojection errors in pixels under a Cauchy loss of scale ``loss_scale`` (iteratively
 reweighted). Each iteration eliminates the points (3×3 blocks) and solves the reduced camera system
 with a dense Cholesky factorisation (conjugate gradients, Jacobi preconditioned, above
@@ -153,14 +153,16 @@ def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int])
     length in a survey looking down at one tilt — so the data does not fix it."""
     lay = _layout(p)
     _, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, options.loss_scale**2)
-    lam = 1e-9  # the scale gauge leaves the system singular in one direction: damp it a little
-    while True:
+    factor = None
+    for lam in (1e-9, 1e-7, 1e-5):  # the scale gauge leaves the system singular in one direction: damp it
         S, _, _ = reduced_system(U, g_c, V, g_p, Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lay.n_c, lam)
         try:
             factor = cho_factor(S)
             break
         except np.linalg.LinAlgError:
-            lam *= 100
+            continue
+    if factor is None:  # no covariance to judge by: nothing looks explained by the rest
+        return {c: np.zeros(lay.intr_k[c]) for c in cameras}
     out = {}
     for c in cameras:
         cols = lay.intr_col[c] + np.arange(lay.intr_k[c])

@@ -91,7 +91,7 @@ def _subdivide(mesh, max_edge: float):
 
 def build_mesh(name: str, views: int | None = None):
     """The scene's triangle mesh (Open3D legacy), metres, z up, ground at z = 0 (the aerial scene's
-    terrain rolls ±2 m about it and covers the footprints of its ``views`` cameras)."""
+    terrain rolls up to 2.6 m about it and covers the footprints of its ``views`` cameras)."""
     import open3d as o3d
 
     if name in ("object", "rings"):
@@ -202,7 +202,7 @@ REPEATED_WALL = ((0.1, 1.6, 0.9), (0.75, 0.0, 0.45))
 def cameras(name: str, width: int = 640, height: int = 480, views: int | None = None) -> list[View]:
     """The scene's true cameras: ``views`` (default ``DEFAULT_VIEWS[name]``) spread along its path; with
     the default counts neighbouring views are at most 15° apart (periodic textures and wide gaps
-    mislead SfM)."""
+    mislead SfM; the aerial survey turns by 20° between rows 8 m apart, under footprints 47 m wide)."""
     f = 0.85 * width
     K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
     if name not in SCENES:

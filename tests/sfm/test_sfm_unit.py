@@ -10,8 +10,15 @@ from recon.camera.projection import param_map, project, to_unified
 from recon.config import SfmOptions
 from recon.eval.poses import evaluate_poses, pose_auc, umeyama
 from recon.io.database import TwoViewGeometry
-from recon.sfm.ba import BAOptions, BAProblem, _layout, _linear_system, intrinsics_correlation, solve
-from recon.sfm.ba_kernels import reduced_system
+from recon.sfm.ba import (
+    BAOptions,
+    BAProblem,
+    _layout,
+    _linear_system,
+    intrinsics_correlation,
+    solve,
+)
+from recon.sfm.ba_kernels import linearize, reduced_system
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import build_tracks
@@ -121,8 +128,7 @@ def test_reduced_system_is_the_schur_complement_of_the_normal_equations(cameras)
     S, rhs, _ = reduced_system(U, g_c, V, g_p, Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lay.n_c, lam)
     # the dense Jacobian of the same residuals: camera-side columns, then 3 per point
     N, n_c, n_p = len(oi), lay.n_c, lay.n_p
-    _, Jc, Jp = np.empty((N, 2)), np.empty((N, 2, lay.obs_cols.shape[1])), np.empty((N, 2, 3))
-    from recon.sfm.ba_kernels import linearize
+    Jc, Jp = np.empty((N, 2, lay.obs_cols.shape[1])), np.empty((N, 2, 3))
     linearize(p.R, p.t, p.points, p.unified, lay.maps, lay.oi, lay.op, lay.obs_xy, lay.image_camera,
               lay.pose_col >= 0, 1.0, np.empty((N, 2)), Jc, Jp)
     J = np.zeros((2 * N, n_c + 1 + 3 * n_p))

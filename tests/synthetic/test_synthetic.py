@@ -165,8 +165,15 @@ def test_street_cameras_walk_down_the_street_looking_left_and_right_in_turn():
 
 
 def test_aerial_survey_flies_a_serpentine_grid_over_terrain_that_fills_every_view():
-    from recon.synthetic.scenes import (AERIAL_ALTITUDE, AERIAL_SPACING, AERIAL_TILT_DEG, _ray_scene, build_mesh,
-                                        cameras, render)
+    from recon.synthetic.scenes import (
+        AERIAL_ALTITUDE,
+        AERIAL_SPACING,
+        AERIAL_TILT_DEG,
+        _ray_scene,
+        build_mesh,
+        cameras,
+        render,
+    )
 
     views = cameras("aerial", 64, 48, views=12)
     centres = np.array([v.center for v in views])
