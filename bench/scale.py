@@ -165,12 +165,18 @@ def map_side(side: str, database: str, out: str) -> dict:
 SIDES = ("recon-incremental", "colmap", "recon-global", "glomap")
 
 
-def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES) -> None:
-    """Mapping time by N: ours against pycolmap's incremental and global mappers (module docstring);
-    ``sides``: some of ``SIDES``."""
+def map_in_fresh_process(side: str, database: Path, out: Path) -> dict:
+    """``map_side`` in a spawned process, so that no side inherits another's imports or memory."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        return pool.submit(map_side, side, str(database), str(out)).result()
+
+
+def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES) -> None:
+    """Mapping time by N: ours against pycolmap's incremental and global mappers (module docstring);
+    ``sides``: some of ``SIDES``."""
     from recon.eval.poses import evaluate_poses
 
     print(f"synthetic {scene}, mapping only: each side reads the same database in a fresh process")
@@ -182,8 +188,7 @@ def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES) 
             database = Path(tmp) / f"{scene}_{n}.db"
             gt = write_synthetic_database(scene, n, database)
             for side in sides:
-                with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-                    run = pool.submit(map_side, side, str(database), str(Path(tmp) / f"{side}_{n}")).result()
+                run = map_in_fresh_process(side, database, Path(tmp) / f"{side}_{n}")
                 times[side][n] = run["wall_s"]
                 m = evaluate_poses(run["poses"], gt) if len(run["poses"]) >= 3 else None
                 auc = (f"{m['auc1']:>6.1f} {m['auc5']:>6.1f} {m['auc10']:>6.1f} {m['rot_err_deg_median']:>8.3f}"
@@ -231,13 +236,9 @@ def end_to_end(n_views: int, scene_dir: Path) -> None:
         print(f"recon: {sfm['models']} model(s), {len(ours)}/{len(gt)} registered in the largest; AUC@1/5/10 "
               f"{m['auc1']:.1f} / {m['auc5']:.1f} / {m['auc10']:.1f}, median rotation error "
               f"{m['rot_err_deg_median']:.4f}°")
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         database = Path(tmp) / "colmap.db"
         shutil.copy(ws / "database.db", database)
-        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-            run = pool.submit(map_side, "colmap", str(database), str(Path(tmp) / "colmap")).result()
+        run = map_in_fresh_process("colmap", database, Path(tmp) / "colmap")
         m = evaluate_poses(run["poses"], gt) if len(run["poses"]) >= 3 else None
         print(f"COLMAP's incremental mapper on the same database: {run['wall_s']:.1f} s, peak {run['peak_rss_mb']:.0f} "
               f"MiB, {len(run['poses'])}/{len(gt)} registered"

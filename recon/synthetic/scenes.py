@@ -208,6 +208,7 @@ def cameras(name: str, width: int = 640, height: int = 480, views: int | None = 
     if name not in SCENES:
         raise ValueError(f"unknown synthetic scene {name!r}; choose from {', '.join(SCENES)}")
     n = views or DEFAULT_VIEWS[name]
+    centres = aerial_centres(n) if name == "aerial" else None
     out = []
     for i in range(n):
         if name in ("object", "texture"):
@@ -221,7 +222,7 @@ def cameras(name: str, width: int = 640, height: int = 480, views: int | None = 
             c = (2.8 * np.cos(e) * np.cos(a), 2.8 * np.cos(e) * np.sin(a), 0.4 + 2.8 * np.sin(e))
             R, t = look_at(c, (0, 0, 0.4))
         elif name == "aerial":  # along the row's flight line, looking down and AERIAL_TILT_DEG forward
-            c = aerial_centres(n)[i]
+            c = centres[i]
             forward = np.array([1.0 if round(c[1] / AERIAL_SPACING) % 2 == 0 else -1.0, 0, 0])
             tilt = np.radians(AERIAL_TILT_DEG)
             z = np.cos(tilt) * np.array([0, 0, -1.0]) + np.sin(tilt) * forward

@@ -18,7 +18,7 @@ from recon.sfm.ba import (
     intrinsics_correlation,
     solve,
 )
-from recon.sfm.ba_kernels import linearize, reduced_system
+from recon.sfm.ba_kernels import reduced_system
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import build_tracks
@@ -123,14 +123,12 @@ def test_reduced_system_is_the_schur_complement_of_the_normal_equations(cameras)
     p = BAProblem(R.copy(), t.copy(), X + 0.01, np.repeat(unified[None], cameras, 0),
                   [param_map(2, {"f", "cx", "cy", "k"})] * cameras, oi, op, xy, image_camera, var)
     lay = _layout(p)
-    r, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, 1.0)
+    N, n_c, n_p = len(oi), lay.n_c, lay.n_p
+    r, Jc, Jp = np.empty((N, 2)), np.empty((N, 2, lay.obs_cols.shape[1])), np.empty((N, 2, 3))
+    _, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, 1.0, (r, Jc, Jp))
     lam = 1e-3
     S, rhs, _ = reduced_system(U, g_c, V, g_p, Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lay.n_c, lam)
     # the dense Jacobian of the same residuals: camera-side columns, then 3 per point
-    N, n_c, n_p = len(oi), lay.n_c, lay.n_p
-    Jc, Jp = np.empty((N, 2, lay.obs_cols.shape[1])), np.empty((N, 2, 3))
-    linearize(p.R, p.t, p.points, p.unified, lay.maps, lay.oi, lay.op, lay.obs_xy, lay.image_camera,
-              lay.pose_col >= 0, 1.0, np.empty((N, 2)), Jc, Jp)
     J = np.zeros((2 * N, n_c + 1 + 3 * n_p))
     for n in range(N):
         for row in range(2):
