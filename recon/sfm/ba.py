@@ -135,14 +135,44 @@ def _layout(p: BAProblem) -> _Layout:
                    obs_cols, obs_pt, point_obs, point_starts)
 
 
-def _linear_system(p: BAProblem, lay: _Layout, s2: float, buffers: tuple | None = None):
-    """Linearise at the current values: weighted residuals and the normal equations' blocks
-    (``buffers``: the residual and Jacobian arrays to fill, allocated when absent)."""
-    N, d = len(lay.oi), lay.obs_cols.shape[1]
-    r, Jc, Jp = buffers or (np.empty((N, 2)), np.empty((N, 2, d)), np.empty((N, 2, 3)))
+@dataclass
+class _Buffers:
+    """What one LM iteration fills, allocated once per solve (the reduced system alone is 8·n_c² bytes;
+    fresh memory of that size costs more to fault in than to fill)."""
+
+    r: np.ndarray  # (N, 2) weighted residuals
+    Jc: np.ndarray  # (N, 2, d) camera-side Jacobians
+    Jp: np.ndarray  # (N, 2, 3) point Jacobians
+    U: np.ndarray  # (n_c + 1, n_c + 1)
+    g_c: np.ndarray  # (n_c + 1,)
+    V: np.ndarray  # (n_p, 3, 3)
+    g_p: np.ndarray  # (n_p, 3)
+    Wt: np.ndarray  # (N, 3, d)
+    S: np.ndarray  # (n_c, n_c) reduced camera system
+    rhs: np.ndarray  # (n_c,)
+    Vinv: np.ndarray  # (n_p, 3, 3)
+
+    @classmethod
+    def of(cls, lay: _Layout) -> _Buffers:
+        N, d, n_c, n_p = len(lay.oi), lay.obs_cols.shape[1], lay.n_c, lay.n_p
+        return cls(np.empty((N, 2)), np.empty((N, 2, d)), np.empty((N, 2, 3)), np.empty((n_c + 1, n_c + 1)),
+                   np.empty(n_c + 1), np.empty((n_p, 3, 3)), np.empty((n_p, 3)), np.empty((N, 3, d)),
+                   np.empty((n_c, n_c)), np.empty(n_c), np.empty((n_p, 3, 3)))
+
+
+def _linear_system(p: BAProblem, lay: _Layout, s2: float, buf: _Buffers) -> None:
+    """Linearise at the current values: weighted residuals, Jacobians and the normal equations'
+    blocks, into ``buf``."""
     linearize(p.R, p.t, p.points, p.unified, lay.maps, lay.oi, lay.op, lay.obs_xy, lay.image_camera,
-              lay.pose_col >= 0, s2, r, Jc, Jp)
-    return r, normal_equations(Jc, Jp, r, lay.obs_cols, lay.obs_pt, lay.n_c, lay.n_p)
+              lay.pose_col >= 0, s2, buf.r, buf.Jc, buf.Jp)
+    normal_equations(buf.Jc, buf.Jp, buf.r, lay.obs_cols, lay.obs_pt, buf.U, buf.g_c, buf.V, buf.g_p, buf.Wt)
+
+
+def _reduced_system(lay: _Layout, buf: _Buffers, lam: float) -> None:
+    """The damped reduced camera system of ``buf``'s normal equations, into ``buf.S``, ``buf.rhs``
+    and ``buf.Vinv`` (``recon.sfm.ba_kernels.reduced_system``)."""
+    reduced_system(buf.U, buf.g_c, buf.V, buf.g_p, buf.Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lam,
+                   buf.S, buf.rhs, buf.Vinv)
 
 
 def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
@@ -152,12 +182,13 @@ def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int])
     system): near 1 where another parameter explains it as well — a principal point against the focal
     length in a survey looking down at one tilt — so the data does not fix it."""
     lay = _layout(p)
-    _, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, options.loss_scale**2)
+    buf = _Buffers.of(lay)
+    _linear_system(p, lay, options.loss_scale**2, buf)
     factor = None
     for lam in (1e-9, 1e-7, 1e-5):  # the scale gauge leaves the system singular in one direction: damp it
-        S, _, _ = reduced_system(U, g_c, V, g_p, Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lay.n_c, lam)
+        _reduced_system(lay, buf, lam)
         try:
-            factor = cho_factor(S)
+            factor = cho_factor(buf.S, overwrite_a=True, check_finite=False)
             break
         except np.linalg.LinAlgError:
             continue
@@ -184,9 +215,7 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     s2 = options.loss_scale**2
     lay = _layout(p)
     n_c = lay.n_c
-    obs_cols, point_obs, point_starts = lay.obs_cols, lay.point_obs, lay.point_starts
-    N, d = len(lay.oi), obs_cols.shape[1]
-    buffers = np.empty((N, 2)), np.empty((N, 2, d)), np.empty((N, 2, 3))
+    buf = _Buffers.of(lay)
 
     def cost_now() -> float:
         return total_cost(p, options)
@@ -196,24 +225,25 @@ def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     layout = (lay.pose_col, lay.intr_col, lay.intr_k, lay.pt_col)
     lam, nu = 1e-4, 2.0
     for iteration in range(options.max_iterations):
-        _, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, s2, buffers)
-        U_diag = np.maximum(np.diag(U)[:n_c], 1e-9)
-        V_diag = np.maximum(np.einsum("nii->ni", V), 1e-9)
-        g_cam = g_c[:n_c]
+        _linear_system(p, lay, s2, buf)
+        U_diag = np.maximum(np.diag(buf.U)[:n_c], 1e-9)
+        V_diag = np.maximum(np.einsum("nii->ni", buf.V), 1e-9)
+        g_cam, g_p = buf.g_c[:n_c], buf.g_p
         while True:
-            S, rhs, Vinv = reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, n_c, lam)
+            _reduced_system(lay, buf, lam)
             try:
-                if n_c <= options.dense_limit:
-                    dc = cho_solve(cho_factor(S), rhs) if n_c else np.zeros(0)
+                if n_c <= options.dense_limit:  # S is refilled at every step: factorise it in place
+                    factor = cho_factor(buf.S, overwrite_a=True, check_finite=False) if n_c else None
+                    dc = cho_solve(factor, buf.rhs) if n_c else np.zeros(0)
                 else:
                     from scipy.sparse.linalg import LinearOperator, cg
 
-                    pre = 1.0 / np.maximum(np.diag(S), 1e-12)
-                    dc, _ = cg(S, rhs, M=LinearOperator(S.shape, lambda x: pre * x), maxiter=500)
+                    pre = 1.0 / np.maximum(np.diag(buf.S), 1e-12)
+                    dc, _ = cg(buf.S, buf.rhs, M=LinearOperator(buf.S.shape, lambda x: pre * x), maxiter=500)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            dp = point_steps(Vinv, g_p, Wt, np.r_[dc, 0.0], obs_cols, point_obs, point_starts)
+            dp = point_steps(buf.Vinv, g_p, buf.Wt, np.r_[dc, 0.0], lay.obs_cols, lay.point_obs, lay.point_starts)
             saved = _parameters(p)
             _apply(p, dc, dp, *layout)
             new_cost = cost_now()

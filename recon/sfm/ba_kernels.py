@@ -113,14 +113,15 @@ def linearize(R, t, points, unified, maps, obs_image, obs_point, obs_xy, image_c
 
 
 @njit(cache=True)
-def normal_equations(Jc, Jp, r, obs_cols, obs_pt, n_c, n_p):
-    """U (n_c+1)², g_c, V (n_p, 3, 3), g_p (n_p, 3) and Wᵀ = Jpᵀ Jc per observation (N, 3, d)."""
+def normal_equations(Jc, Jp, r, obs_cols, obs_pt, U, g_c, V, g_p, Wt):
+    """Into U (n_c+1)², g_c (n_c+1,), V (n_p, 3, 3), g_p (n_p, 3) and Wᵀ = Jpᵀ Jc per observation
+    (N, 3, d; zero for fixed points), overwriting them."""
     N, d = Jc.shape[0], Jc.shape[2]
-    U = np.zeros((n_c + 1, n_c + 1))
-    g_c = np.zeros(n_c + 1)
-    V = np.zeros((n_p, 3, 3))
-    g_p = np.zeros((n_p, 3))
-    Wt = np.zeros((N, 3, d))
+    n_c = len(g_c) - 1
+    U[:] = 0.0
+    g_c[:] = 0.0
+    V[:] = 0.0
+    g_p[:] = 0.0
     for n in range(N):
         cols = obs_cols[n]
         for a in range(d):
@@ -132,6 +133,7 @@ def normal_equations(Jc, Jp, r, obs_cols, obs_pt, n_c, n_p):
                 U[ca, cols[b]] += Jc[n, 0, a] * Jc[n, 0, b] + Jc[n, 1, a] * Jc[n, 1, b]
         p = obs_pt[n]
         if p < 0:
+            Wt[n] = 0.0
             continue
         for a in range(3):
             g_p[p, a] += Jp[n, 0, a] * r[n, 0] + Jp[n, 1, a] * r[n, 1]
@@ -139,7 +141,6 @@ def normal_equations(Jc, Jp, r, obs_cols, obs_pt, n_c, n_p):
                 V[p, a, b] += Jp[n, 0, a] * Jp[n, 0, b] + Jp[n, 1, a] * Jp[n, 1, b]
             for b in range(d):
                 Wt[n, a, b] = Jp[n, 0, a] * Jc[n, 0, b] + Jp[n, 1, a] * Jc[n, 1, b]
-    return U, g_c, V, g_p, Wt
 
 
 @njit(cache=True)
@@ -160,11 +161,22 @@ def _damped_inverse(V, lam):
 
 
 @njit(cache=True)
-def _shared_intrinsics_coupling(A, Z, W, pose, L, intr, k):
+def _subtract_symmetric(S, r, c, v):
+    """S −= v at (r, c) and (c, r) of a symmetric matrix of which only the upper triangle is kept."""
+    if r < c:
+        S[r, c] -= v
+    elif r > c:
+        S[c, r] -= v
+    else:
+        S[r, r] -= 2.0 * v
+
+
+@njit(cache=True)
+def _shared_intrinsics_coupling(S, Z, W, pose, L, intr, k):
     """A point's coupling terms of the intrinsics columns ``intr .. intr + k`` that all its ``L``
-    observations share, into ``A`` as ``reduced_system`` lays it out (S = A + Aᵀ): with
-    z = Σ_x Z_x and w = Σ_y W_y over the intrinsics columns, the rows intr × pose_y get zᵀ W_y (every
-    ordered pair at once) and intr × intr half of zᵀ w — O(L) where the pairs are O(L²)."""
+    observations share, into the upper triangle of ``S``: with z = Σ_x Z_x and w = Σ_y W_y over the
+    intrinsics columns, the block pose_y × intr gets (zᵀ W_y)ᵀ (every ordered pair at once) and
+    intr × intr zᵀ w — O(L) where the pairs are O(L²)."""
     z = np.zeros((3, k))
     w = np.zeros((3, k))
     for x in range(L):
@@ -174,28 +186,44 @@ def _shared_intrinsics_coupling(A, Z, W, pose, L, intr, k):
                 w[a, q] += W[x, a, 6 + q]
     for q in range(k):
         for s in range(k):
-            A[intr + q, intr + s] -= 0.5 * (z[0, q] * w[0, s] + z[1, q] * w[1, s] + z[2, q] * w[2, s])
+            _subtract_symmetric(S, intr + q, intr + s, 0.5 * (z[0, q] * w[0, s] + z[1, q] * w[1, s] + z[2, q] * w[2, s]))
         for y in range(L):
             if pose[y] < 0:
                 continue
             for s in range(6):
-                A[intr + q, pose[y] + s] -= z[0, q] * W[y, 0, s] + z[1, q] * W[y, 1, s] + z[2, q] * W[y, 2, s]
+                S[pose[y] + s, intr + q] -= z[0, q] * W[y, 0, s] + z[1, q] * W[y, 1, s] + z[2, q] * W[y, 2, s]
 
 
 @njit(cache=True)
-def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, n_c, lam):
-    """The damped reduced camera system S dc = rhs, S = U + λD − Σ_p W_p V_p⁻¹ W_pᵀ,
-    rhs = −(g_c − Σ_p W_p V_p⁻¹ g_p); also V_p⁻¹ (damped). ``point_obs[point_starts[p]:
-    point_starts[p + 1]]`` are point p's observations.
+def _complete_symmetric(S, U, lam, block=64):
+    """S ← S + U + λ·diag(max(diag U, 1e-9)) on the upper triangle, then the lower one mirrored
+    (in tiles, to stay in cache)."""
+    n = len(S)
+    for a in range(n):
+        for b in range(a, n):
+            S[a, b] += U[a, b]
+        S[a, a] += lam * max(U[a, a], 1e-9)
+    for a0 in range(0, n, block):
+        for b0 in range(a0, n, block):
+            for a in range(a0, min(a0 + block, n)):
+                for b in range(max(b0, a + 1), min(b0 + block, n)):
+                    S[b, a] = S[a, b]
 
-    Per point, only the blocks of observation pairs x ≤ y are formed, into ``A`` (half of each
-    x = y block); the coupling term is then A + Aᵀ. An observation's columns are two runs: its pose
-    (6, absent when fixed) and its camera's free intrinsics."""
-    n_p, d = len(V), Wt.shape[2]
+
+@njit(cache=True)
+def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, lam, S, rhs, Vinv):
+    """Into S (n_c, n_c), rhs (n_c,) and Vinv (n_p, 3, 3), overwriting them: the damped reduced
+    camera system S dc = rhs, S = U + λD − Σ_p W_p V_p⁻¹ W_pᵀ, rhs = −(g_c − Σ_p W_p V_p⁻¹ g_p),
+    and V_p⁻¹ (damped). ``point_obs[point_starts[p]:point_starts[p + 1]]`` are point p's observations.
+
+    Per point, only the blocks of observation pairs x ≤ y are formed (half of each x = y block,
+    which is symmetric), and only into S's upper triangle, mirrored at the end. An observation's
+    columns are two runs: its pose (6, absent when fixed) and its camera's free intrinsics, which
+    come after every pose column."""
+    n_p, d, n_c = len(V), Wt.shape[2], len(S)
     k_max = d - 6
-    A = np.zeros((n_c + 1, n_c + 1))
-    rhs = -g_c.copy()
-    Vinv = np.empty((n_p, 3, 3))
+    S[:] = 0.0
+    full_rhs = -g_c  # n_c + 1: the last is the discarded slot of fixed columns
     L_max = 0
     for p in range(n_p):
         L_max = max(L_max, point_starts[p + 1] - point_starts[p])
@@ -225,7 +253,7 @@ def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, n_c, l
             for q in range(d):
                 w0, w1, w2 = Wt[n, 0, q], Wt[n, 1, q], Wt[n, 2, q]
                 W[L, 0, q], W[L, 1, q], W[L, 2, q] = w0, w1, w2
-                rhs[cols[q]] += w0 * vg0 + w1 * vg1 + w2 * vg2
+                full_rhs[cols[q]] += w0 * vg0 + w1 * vg1 + w2 * vg2
                 Z[L, 0, q] = Vi[0, 0] * w0 + Vi[0, 1] * w1 + Vi[0, 2] * w2
                 Z[L, 1, q] = Vi[1, 0] * w0 + Vi[1, 1] * w1 + Vi[1, 2] * w2
                 Z[L, 2, q] = Vi[2, 0] * w0 + Vi[2, 1] * w1 + Vi[2, 2] * w2
@@ -234,36 +262,40 @@ def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, n_c, l
         for x in range(1, L):
             shared = shared and intr[x] == intr[0] and n_intr[x] == n_intr[0]
         if shared:  # one camera's intrinsics in every observation: its coupling sums over them first
-            _shared_intrinsics_coupling(A, Z, W, pose, L, intr[0], n_intr[0])
+            _shared_intrinsics_coupling(S, Z, W, pose, L, intr[0], n_intr[0])
         for x in range(L):
             for y in range(x, L):
                 h = 0.5 if x == y else 1.0  # a diagonal block is symmetric: half of it, twice
-                if pose[x] >= 0:
+                px, py = pose[x], pose[y]
+                if px >= 0:
                     for q in range(6):
                         z0, z1, z2 = h * Z[x, 0, q], h * Z[x, 1, q], h * Z[x, 2, q]
-                        row = pose[x] + q
-                        if pose[y] >= 0:
+                        if py >= 0:
                             for s in range(6):
-                                A[row, pose[y] + s] -= z0 * W[y, 0, s] + z1 * W[y, 1, s] + z2 * W[y, 2, s]
+                                v = z0 * W[y, 0, s] + z1 * W[y, 1, s] + z2 * W[y, 2, s]
+                                if px < py:
+                                    S[px + q, py + s] -= v
+                                elif px > py:
+                                    S[py + s, px + q] -= v
+                                else:
+                                    _subtract_symmetric(S, px + q, py + s, v)
                         if not shared:
                             for s in range(n_intr[y]):
-                                A[row, intr[y] + s] -= (z0 * W[y, 0, 6 + s] + z1 * W[y, 1, 6 + s]
-                                                        + z2 * W[y, 2, 6 + s])
+                                S[px + q, intr[y] + s] -= (z0 * W[y, 0, 6 + s] + z1 * W[y, 1, 6 + s]
+                                                           + z2 * W[y, 2, 6 + s])
                 if shared:
                     continue
                 for q in range(n_intr[x]):
                     z0, z1, z2 = h * Z[x, 0, 6 + q], h * Z[x, 1, 6 + q], h * Z[x, 2, 6 + q]
                     row = intr[x] + q
-                    if pose[y] >= 0:
+                    if py >= 0:
                         for s in range(6):
-                            A[row, pose[y] + s] -= z0 * W[y, 0, s] + z1 * W[y, 1, s] + z2 * W[y, 2, s]
+                            S[py + s, row] -= z0 * W[y, 0, s] + z1 * W[y, 1, s] + z2 * W[y, 2, s]
                     for s in range(n_intr[y]):
-                        A[row, intr[y] + s] -= z0 * W[y, 0, 6 + s] + z1 * W[y, 1, 6 + s] + z2 * W[y, 2, 6 + s]
-    S = A + A.T
-    for q in range(n_c):
-        S[q, q] += lam * max(U[q, q], 1e-9)
-    S += U
-    return S[:n_c, :n_c].copy(), rhs[:n_c].copy(), Vinv
+                        _subtract_symmetric(S, row, intr[y] + s, z0 * W[y, 0, 6 + s] + z1 * W[y, 1, 6 + s]
+                                            + z2 * W[y, 2, 6 + s])
+    _complete_symmetric(S, U, lam)
+    rhs[:] = full_rhs[:n_c]
 
 
 @njit(cache=True)

@@ -64,6 +64,43 @@ class Model:
     active: dict[int, np.ndarray] = field(default_factory=dict)  # track id -> bool per element
     ba_seconds: float = 0.0
     ba_runs: int = 0
+    visibility: Visibility | None = field(default=None, repr=False, compare=False)  # the mapper's; None: rebuild
+
+
+class Visibility:
+    """A model's points seen from the tracks' side: which tracks have a point (``has``) and, per
+    image, how many of its keypoints see one (``count``) and how many in each cell of a 4×4 grid
+    over the image (``cells``, (n_images, 16)). The mapper keeps it up to date as points come and go,
+    so that ranking the next images costs O(images), not O(observations), per registration."""
+
+    def __init__(self, tracks: Tracks, data: SfmInput, point_ids):
+        self.tracks = tracks
+        n_images = len(data.keypoints)
+        # per row of tracks.flat: the cell its keypoint falls in (the initial principal point is the centre)
+        size = 2 * data.camera_unified[data.image_camera[tracks.flat[:, 0]], 2:4]
+        xy = data.pixels(tracks.flat)
+        self.cell_of_row = (np.clip(xy[:, 0] / size[:, 0] * 4, 0, 3).astype(np.int64) * 4
+                            + np.clip(xy[:, 1] / size[:, 1] * 4, 0, 3).astype(np.int64))
+        self.has = np.zeros(len(tracks.elements), bool)
+        self.count = np.zeros(n_images, np.int64)
+        self.cells = np.zeros((n_images, 16), np.int64)
+        self.add(np.fromiter(point_ids, np.int64))
+
+    def add(self, track_ids: np.ndarray) -> None:
+        self._update(track_ids[~self.has[track_ids]], True)
+
+    def remove(self, track_ids: np.ndarray) -> None:
+        self._update(track_ids[self.has[track_ids]], False)
+
+    def _update(self, track_ids: np.ndarray, added: bool) -> None:
+        track_ids = np.unique(track_ids)
+        self.has[track_ids] = added
+        rows, _ = self.tracks.gather(track_ids)
+        images = self.tracks.flat[rows, 0]
+        sign = 1 if added else -1
+        n = len(self.count)
+        self.count += sign * np.bincount(images, minlength=n)
+        self.cells += sign * np.bincount(images * 16 + self.cell_of_row[rows], minlength=16 * n).reshape(n, 16)
 
 
 @dataclass
@@ -113,11 +150,14 @@ class IncrementalMapper:
             self.normalised_cache[key] = unproject(self.data.keypoints[image], model.unified[cam])
         return self.normalised_cache[key][kp_idx]
 
+    def _visibility(self, model: Model) -> Visibility:
+        if model.visibility is None:
+            model.visibility = Visibility(self.tracks, self.data, model.points)
+        return model.visibility
+
     def _triangulated(self, model: Model) -> np.ndarray:
-        """Per track: whether the model has its point."""
-        has = np.zeros(len(self.tracks.elements), bool)
-        has[np.fromiter(model.points, np.int64, len(model.points))] = True
-        return has
+        """Per track: whether the model has its point (read only)."""
+        return self._visibility(model).has
 
     def _triangulate(self, model: Model, tracks) -> int:
         """Robust triangulation of the tracks' registered observations; returns how many got a point.
@@ -200,6 +240,7 @@ class IncrementalMapper:
             active[slots[k][good[k]]] = True
             model.points[int(tracks[k])] = X_best[k]
             model.active[int(tracks[k])] = active
+        self._visibility(model).add(tracks[keep])
         return int(keep.sum())
 
     def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray):
@@ -283,23 +324,16 @@ class IncrementalMapper:
 
     # --- registration ---------------------------------------------------------------------------
     def _next_images(self, model: Model, excluded: set[int]) -> list[tuple[float, int, int]]:
-        """Unregistered images ranked by visible triangulated points × their spread over a 4×4 grid."""
-        ranked = []
-        has = self._triangulated(model)
-        for i in range(self.n_images):
-            if i in model.R or i in excluded:
-                continue
-            tr = self.tracks.of_keypoint[i]
-            vis = np.nonzero(tr >= 0)[0]
-            vis = vis[has[tr[vis]]]
-            if len(vis) == 0:
-                continue
-            cam = self.data.image_camera[i]
-            w, h = 2 * model.unified[cam, 2], 2 * model.unified[cam, 3]
-            xy = self.data.keypoints[i][vis]
-            cells = np.unique((np.clip(xy[:, 0] / w * 4, 0, 3).astype(int)) * 4 + np.clip(xy[:, 1] / h * 4, 0, 3).astype(int))
-            ranked.append((len(vis) * len(cells) / 16.0, len(vis), i))
-        return sorted(ranked, reverse=True)
+        """Unregistered images ranked by visible triangulated points × their spread over a 4×4 grid,
+        as (score, visible points, image), best first."""
+        vis = self._visibility(model)
+        candidate = vis.count > 0
+        candidate[list(model.R)] = False
+        candidate[list(excluded)] = False
+        images = np.nonzero(candidate)[0]
+        count = vis.count[images]
+        score = count * np.count_nonzero(vis.cells[images], axis=1) / 16.0
+        return sorted(zip(score.tolist(), count.tolist(), images.tolist()), reverse=True)
 
     def _register(self, model: Model, image: int) -> bool:
         """PnP on the 2D-3D matches; where that fails, the structure-less fallback."""
@@ -389,7 +423,12 @@ class IncrementalMapper:
         images = sorted(model.R)
         img_index = np.full(self.n_images, -1)
         img_index[images] = np.arange(len(images))
-        point_ids = list(model.points)
+        if variable is None:
+            point_ids = list(model.points)
+        else:  # the points of the window's images' tracks (not all the model's: a local BA stays local)
+            seen = np.unique(np.concatenate([self.tracks.of_keypoint[i] for i in variable]))
+            seen = seen[seen >= 0]
+            point_ids = seen[self._triangulated(model)[seen]].tolist()
         rows, owner = self.tracks.active_rows(point_ids, model.active)
         if variable is not None:
             in_window = np.zeros(self.n_images, bool)
@@ -471,6 +510,7 @@ class IncrementalMapper:
             drop[mine] = (r @ r.transpose(0, 2, 1)).min(axis=(1, 2)) > cos_min
         for n in np.nonzero(drop)[0]:
             del model.points[point_ids[n]], model.active[point_ids[n]]
+        self._visibility(model).remove(ids[drop])
 
     # --- driver ---------------------------------------------------------------------------------
     def run(self) -> SfmResult:
@@ -590,6 +630,7 @@ class IncrementalMapper:
             return
         self.log.info(f"[sfm] principal point moved {shift.max():.1f} px: kept fixed in the final BA")
         model.unified, model.R, model.t, model.points, model.active = before
+        model.visibility = None
         self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, last=True)
 
     def _final_maps(self, model: Model, fixed: set[int]) -> list[np.ndarray]:

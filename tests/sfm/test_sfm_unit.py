@@ -13,12 +13,13 @@ from recon.io.database import TwoViewGeometry
 from recon.sfm.ba import (
     BAOptions,
     BAProblem,
+    _Buffers,
     _layout,
     _linear_system,
+    _reduced_system,
     intrinsics_correlation,
     solve,
 )
-from recon.sfm.ba_kernels import reduced_system
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import build_tracks
@@ -124,10 +125,11 @@ def test_reduced_system_is_the_schur_complement_of_the_normal_equations(cameras)
                   [param_map(2, {"f", "cx", "cy", "k"})] * cameras, oi, op, xy, image_camera, var)
     lay = _layout(p)
     N, n_c, n_p = len(oi), lay.n_c, lay.n_p
-    r, Jc, Jp = np.empty((N, 2)), np.empty((N, 2, lay.obs_cols.shape[1])), np.empty((N, 2, 3))
-    _, (U, g_c, V, g_p, Wt) = _linear_system(p, lay, 1.0, (r, Jc, Jp))
+    buf = _Buffers.of(lay)
+    _linear_system(p, lay, 1.0, buf)
     lam = 1e-3
-    S, rhs, _ = reduced_system(U, g_c, V, g_p, Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lay.n_c, lam)
+    _reduced_system(lay, buf, lam)
+    r, Jc, Jp, S, rhs = buf.r, buf.Jc, buf.Jp, buf.S, buf.rhs
     # the dense Jacobian of the same residuals: camera-side columns, then 3 per point
     J = np.zeros((2 * N, n_c + 1 + 3 * n_p))
     for n in range(N):
