@@ -32,6 +32,10 @@ class Stage:
     def _function(self, name: str) -> Callable:
         return getattr(importlib.import_module(f"recon.stages.{self.name}"), name)
 
+    def load(self) -> None:
+        """Import the stage's module (start-up, which its wall time leaves out)."""
+        importlib.import_module(f"recon.stages.{self.name}")
+
     def run(self, ctx) -> dict:
         return self._function("run")(ctx)
 

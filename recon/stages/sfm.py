@@ -15,7 +15,6 @@ from recon.camera.projection import from_unified, to_unified
 from recon.io.atomic import fsync_folder, write_json
 from recon.io.colmap_model import write_reconstruction
 from recon.sfm.clusters import clustered_sfm
-from recon.sfm.global_mapper import GlobalMapper
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 from recon.workspace import Workspace
 
@@ -102,6 +101,8 @@ def run(ctx) -> dict:
     else:
         bar = ctx.progress(len(images), "sfm")
         if opts.mapper == "global":  # one step: every image of the model at once
+            from recon.sfm.global_mapper import GlobalMapper  # scipy.spatial: imported only when used
+
             result = GlobalMapper(data, opts, ctx.log, progress=bar.update).run()
         else:  # one image at a time
             result = IncrementalMapper(data, opts, ctx.log, progress=lambda n: bar.update(1)).run()
