@@ -124,7 +124,7 @@ class IncrementalMapper:
         self.n_images = len(data.keypoints)
         self.tracks = build_tracks([len(k) for k in data.keypoints],
                                    {k: g.inliers for k, g in data.geometries.items()})
-        self.normalised_cache: dict[tuple[int, bytes], np.ndarray] = {}
+        self.normalised_cache: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}  # see _normalised
         free = set()
         if not options.fix_intrinsics:
             if options.refine_focal:
@@ -141,14 +141,23 @@ class IncrementalMapper:
 
     # --- helpers --------------------------------------------------------------------------------
     def _normalised(self, model: Model, image: int, kp_idx: np.ndarray) -> np.ndarray:
-        """Normalised coordinates of keypoints, all of an image unprojected once per intrinsics value."""
+        """Normalised coordinates of keypoints. The keypoints in tracks are unprojected once per image
+        and intrinsics value; others (an initial pair's or a structure-less registration's inliers
+        outside any track) each time."""
         cam = self.data.image_camera[image]
         key = (image, model.unified[cam].tobytes())
         if key not in self.normalised_cache:
             if len(self.normalised_cache) > 4 * self.n_images:
                 self.normalised_cache.clear()
-            self.normalised_cache[key] = unproject(self.data.keypoints[image], model.unified[cam])
-        return self.normalised_cache[key][kp_idx]
+            tracked = np.flatnonzero(self.tracks.of_keypoint[image] >= 0)
+            position = np.full(len(self.data.keypoints[image]), -1, np.int32)
+            position[tracked] = np.arange(len(tracked))
+            self.normalised_cache[key] = position, unproject(self.data.keypoints[image][tracked], model.unified[cam])
+        position, normalised = self.normalised_cache[key]
+        at = position[kp_idx]
+        if np.all(at >= 0):
+            return normalised[at]
+        return unproject(self.data.keypoints[image][kp_idx], model.unified[cam])
 
     def _visibility(self, model: Model) -> Visibility:
         if model.visibility is None:

@@ -100,8 +100,8 @@ def run(ctx) -> dict:
         result = clustered_sfm(data, opts, ctx.executor, ctx.log)
     else:
         bar = ctx.progress(len(images), "sfm")
-        if opts.mapper == "global":  # one step: every image of the model at once
-            from recon.sfm.global_mapper import GlobalMapper  # scipy.spatial: imported only when used
+        if opts.mapper == "global":  # one step: every image of the model at once; imported only here
+            from recon.sfm.global_mapper import GlobalMapper
 
             result = GlobalMapper(data, opts, ctx.log, progress=bar.update).run()
         else:  # one image at a time
