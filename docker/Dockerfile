@@ -23,6 +23,12 @@ COPY docker/dask.yaml /etc/dask/dask.yaml
 ENV PATH=/opt/recon/bin:$PATH \
     VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow \
     PYTHONUNBUFFERED=1
+# Compile the Numba kernels (synthetic scenes, tracks, bundle adjustment, plane sweep) into the package's
+# caches once, as root while the package is writable: a container starts fresh, and would compile them on
+# every run (about 10 s). The whole default pipeline on a small synthetic scene, about 80 s on 2 cores.
+RUN recon synth /tmp/warm --scene object --views 12 --size 640x480 \
+ && recon run /tmp/warm/images -o /tmp/warm/workspace --quiet \
+ && rm -rf /tmp/warm
 USER recon
 WORKDIR /data
 ENTRYPOINT ["recon"]
