@@ -186,7 +186,8 @@ def _shared_intrinsics_coupling(S, Z, W, pose, L, intr, k):
                 w[a, q] += W[x, a, 6 + q]
     for q in range(k):
         for s in range(k):
-            _subtract_symmetric(S, intr + q, intr + s, 0.5 * (z[0, q] * w[0, s] + z[1, q] * w[1, s] + z[2, q] * w[2, s]))
+            zw = z[0, q] * w[0, s] + z[1, q] * w[1, s] + z[2, q] * w[2, s]
+            _subtract_symmetric(S, intr + q, intr + s, 0.5 * zw)
         for y in range(L):
             if pose[y] < 0:
                 continue
