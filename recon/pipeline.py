@@ -249,11 +249,12 @@ def _run_stages(ctx: Context, stages: list[Stage], state: dict, summary: dict) -
         ws.write_state(state)
         log.info(f"[{stage.name}] {'repairing' if repair else 'resuming' if resumed else 'running'}")
         ctx.executor.start()  # when the state said every stage was done but options have changed
-        stage.load()
         reset_peak_rss()
         ctx.executor.worker_peak_mb = 0.0
-        started, t0 = now(), time.perf_counter()
+        started = now()
         try:
+            stage.load()  # importing its module is start-up: left out of the stage's wall time
+            t0 = time.perf_counter()
             counts = stage.run(ctx)
         except BaseException as exc:
             if isinstance(exc, Exception):
