@@ -69,8 +69,8 @@ class Model:
 
 class Visibility:
     """A model's points seen from the tracks' side: which tracks have a point (``has``) and, per
-    image, how many of its keypoints see one (``count``) and how many in each cell of a 4×4 grid
-    over the image (``cells``, (n_images, 16)). The mapper keeps it up to date as points come and go,
+    image, how many of its keypoints see one in each cell of a 4×4 grid over the image (``cells``,
+    (n_images, 16)). The mapper keeps it up to date as points come and go,
     so that ranking the next images costs O(images), not O(observations), per registration."""
 
     def __init__(self, tracks: Tracks, data: SfmInput, point_ids):
@@ -82,7 +82,6 @@ class Visibility:
         self.cell_of_row = (np.clip(xy[:, 0] / size[:, 0] * 4, 0, 3).astype(np.int64) * 4
                             + np.clip(xy[:, 1] / size[:, 1] * 4, 0, 3).astype(np.int64))
         self.has = np.zeros(len(tracks.elements), bool)
-        self.count = np.zeros(n_images, np.int64)
         self.cells = np.zeros((n_images, 16), np.int64)
         self.add(np.fromiter(point_ids, np.int64))
 
@@ -98,8 +97,7 @@ class Visibility:
         rows, _ = self.tracks.gather(track_ids)
         images = self.tracks.flat[rows, 0]
         sign = 1 if added else -1
-        n = len(self.count)
-        self.count += sign * np.bincount(images, minlength=n)
+        n = len(self.cells)
         self.cells += sign * np.bincount(images * 16 + self.cell_of_row[rows], minlength=16 * n).reshape(n, 16)
 
 
@@ -336,11 +334,12 @@ class IncrementalMapper:
         """Unregistered images ranked by visible triangulated points × their spread over a 4×4 grid,
         as (score, visible points, image), best first."""
         vis = self._visibility(model)
-        candidate = vis.count > 0
+        visible = vis.cells.sum(axis=1)
+        candidate = visible > 0
         candidate[list(model.R)] = False
         candidate[list(excluded)] = False
         images = np.nonzero(candidate)[0]
-        count = vis.count[images]
+        count = visible[images]
         score = count * np.count_nonzero(vis.cells[images], axis=1) / 16.0
         return sorted(zip(score.tolist(), count.tolist(), images.tolist()), reverse=True)
 
