@@ -11,9 +11,11 @@ with a dense Cholesky factorisation (conjugate gradients, Jacobi preconditioned,
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import get_num_threads, set_num_threads
 from scipy.linalg import cho_factor, cho_solve
 
 from recon.geometry import rotations_from_vectors
@@ -23,6 +25,7 @@ from recon.sfm.ba_kernels import (
     normal_equations,
     point_steps,
     reduced_system,
+    row_bounds,
 )
 
 
@@ -99,6 +102,9 @@ class _Layout:
     obs_pt: np.ndarray  # (N,) variable point of each observation, or -1
     point_obs: np.ndarray  # observations sorted by variable point
     point_starts: np.ndarray  # (n_p + 1,) where each point's observations start in point_obs
+    image_obs: np.ndarray  # observations sorted by image
+    image_starts: np.ndarray  # (n_images + 1,) where each image's observations start in image_obs
+    row_bounds: np.ndarray  # the reduced system's rows per thread (``recon.sfm.ba_kernels.row_bounds``)
 
 
 def _layout(p: BAProblem) -> _Layout:
@@ -130,9 +136,13 @@ def _layout(p: BAProblem) -> _Layout:
     point_obs = np.nonzero(obs_pt >= 0)[0]
     point_obs = point_obs[np.argsort(obs_pt[point_obs], kind="stable")]
     point_starts = np.searchsorted(obs_pt[point_obs], np.arange(n_p + 1))
+    image_obs = np.argsort(oi, kind="stable")
+    image_starts = np.searchsorted(oi[image_obs], np.arange(n_img + 1))
+    n_pose = 6 * int(p.variable_images.sum())
+    bounds = row_bounds(obs_cols, point_obs, point_starts, n_pose, n_c, get_num_threads())
     return _Layout(pose_col, intr_col, intr_k, pt_col, n_c, n_p, maps, oi, op,
                    np.ascontiguousarray(p.obs_xy, np.float64), np.ascontiguousarray(p.image_camera, np.int64),
-                   obs_cols, obs_pt, point_obs, point_starts)
+                   obs_cols, obs_pt, point_obs, point_starts, image_obs, image_starts, bounds)
 
 
 @dataclass
@@ -165,14 +175,15 @@ def _linear_system(p: BAProblem, lay: _Layout, s2: float, buf: _Buffers) -> None
     blocks, into ``buf``."""
     linearize(p.R, p.t, p.points, p.unified, lay.maps, lay.oi, lay.op, lay.obs_xy, lay.image_camera,
               lay.pose_col >= 0, s2, buf.r, buf.Jc, buf.Jp)
-    normal_equations(buf.Jc, buf.Jp, buf.r, lay.obs_cols, lay.obs_pt, buf.U, buf.g_c, buf.V, buf.g_p, buf.Wt)
+    normal_equations(buf.Jc, buf.Jp, buf.r, lay.obs_cols, lay.obs_pt, lay.image_obs, lay.image_starts, lay.point_obs,
+                     lay.point_starts, buf.U, buf.g_c, buf.V, buf.g_p, buf.Wt)
 
 
 def _reduced_system(lay: _Layout, buf: _Buffers, lam: float) -> None:
     """The damped reduced camera system of ``buf``'s normal equations, into ``buf.S``, ``buf.rhs``
     and ``buf.Vinv`` (``recon.sfm.ba_kernels.reduced_system``)."""
     reduced_system(buf.U, buf.g_c, buf.V, buf.g_p, buf.Wt, lay.obs_cols, lay.point_obs, lay.point_starts, lam,
-                   buf.S, buf.rhs, buf.Vinv)
+                   lay.row_bounds, buf.S, buf.rhs, buf.Vinv)
 
 
 def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
@@ -205,11 +216,32 @@ def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int])
     return out
 
 
+PARALLEL_MIN_OBSERVATIONS = 100_000  # smaller problems run the compiled loops on one thread
+
+
+@contextmanager
+def _kernel_threads(n_observations: int):
+    """Numba's threads for a problem of this size: all of them from ``PARALLEL_MIN_OBSERVATIONS``, else
+    one. Below that, waking the threads costs more than they save, and while LAPACK's threads still
+    spin after a factorisation, two pools fight over the cores. The results are the same either way."""
+    previous = get_num_threads()
+    set_num_threads(previous if n_observations >= PARALLEL_MIN_OBSERVATIONS else 1)
+    try:
+        yield
+    finally:
+        set_num_threads(previous)
+
+
 def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
     """Run LM until the relative cost decrease is below ``function_tolerance``.
 
     Linearisation, the normal equations and the Schur complement are compiled loops
     (``recon.sfm.ba_kernels``); the reduced camera system is solved by LAPACK."""
+    with _kernel_threads(len(p.obs_image)):
+        return _solve(p, options)
+
+
+def _solve(p: BAProblem, options: BAOptions | None) -> BAReport:
     options = options or BAOptions()
     t0 = time.perf_counter()
     s2 = options.loss_scale**2

@@ -1,17 +1,22 @@
 """Compiled loops of the bundle adjuster (Numba): linearisation, normal equations, Schur complement.
 
-Every loop runs over observations or points in a fixed order, single-threaded, so results do not
-depend on thread counts. Layouts (see ``recon.sfm.ba.solve``): an observation's camera-side columns
-``obs_cols[n]`` (6 pose columns, then its camera's free intrinsics) index the reduced camera system,
-with ``n_c`` a discarded slot for fixed ones; ``obs_pt[n]`` is its variable point or -1. Projection
-is ``recon.camera.projection``'s unified model; residuals are pixels, weighted by √w of the Cauchy
-loss (IRLS).
+The loops run on Numba's threads (all cores unless ``NUMBA_NUM_THREADS`` says otherwise), and their
+results do not depend on how many there are: every thread writes its own entries (an image's, a
+point's, an observation's, or a range of the reduced system's rows), each entry is summed in the
+same order whatever the partition, and sums over observations are taken per fixed chunk
+(``CHUNKS``) and then added in order. Layouts (see ``recon.sfm.ba.solve``): an observation's
+camera-side columns ``obs_cols[n]`` (6 pose columns, then its camera's free intrinsics) index the
+reduced camera system, with ``n_c`` a discarded slot for fixed ones; ``obs_pt[n]`` is its variable
+point or -1. Projection is ``recon.camera.projection``'s unified model; residuals are pixels,
+weighted by √w of the Cauchy loss (IRLS).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
+
+CHUNKS = 64  # fixed partition of the observations for the cost sums
 
 
 @njit(cache=True, error_model="numpy")
@@ -27,137 +32,159 @@ def _project_one(X0, X1, X2, P):
     return P[0] * du + P[2], P[1] * dv + P[3]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy")
 def cauchy_cost(R, t, points, unified, obs_image, obs_point, obs_xy, image_camera, s2):
     """Σ s² log(1 + ‖r‖²/s²) over all observations."""
+    N = len(obs_image)
+    partial = np.zeros(CHUNKS)
+    for chunk in prange(CHUNKS):
+        total = 0.0
+        for n in range(chunk * N // CHUNKS, (chunk + 1) * N // CHUNKS):
+            i, p = obs_image[n], obs_point[n]
+            X = points[p]
+            X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
+            X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
+            X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
+            x, y = _project_one(X0, X1, X2, unified[image_camera[i]])
+            ex, ey = x - obs_xy[n, 0], y - obs_xy[n, 1]
+            total += s2 * np.log1p((ex * ex + ey * ey) / s2)
+        partial[chunk] = total
+    return _sum_in_order(partial)
+
+
+@njit(cache=True)
+def _sum_in_order(values):
     total = 0.0
-    for n in range(len(obs_image)):
-        i, p = obs_image[n], obs_point[n]
-        X = points[p]
-        X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
-        X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
-        X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
-        x, y = _project_one(X0, X1, X2, unified[image_camera[i]])
-        ex, ey = x - obs_xy[n, 0], y - obs_xy[n, 1]
-        total += s2 * np.log1p((ex * ex + ey * ey) / s2)
+    for v in values:
+        total += v
     return total
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy")
 def linearize(R, t, points, unified, maps, obs_image, obs_point, obs_xy, image_camera, pose_variable, s2,
               r, Jc, Jp):
     """Weighted residuals ``r`` (N, 2), camera-side Jacobians ``Jc`` (N, 2, 6 + k) — rotation δθ,
     translation, then the free intrinsics through ``maps`` (n_cameras, 8, k) — and point Jacobians
     ``Jp`` (N, 2, 3), written in place; returns the Cauchy cost."""
     k = maps.shape[2]
-    total = 0.0
-    JX = np.empty((2, 3))
-    JP = np.empty((2, 8))
-    for n in range(len(obs_image)):
-        i, c = obs_image[n], image_camera[obs_image[n]]
-        X = points[obs_point[n]]
-        X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
-        X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
-        X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
-        P = unified[c]
-        fx, fy, k1, k2, p1, p2 = P[0], P[1], P[4], P[5], P[6], P[7]
-        iz = 1.0 / X2
-        u, v = X0 * iz, X1 * iz
-        uu, vv, uv = u * u, v * v, u * v
-        r2 = uu + vv
-        radial = 1.0 + k1 * r2 + k2 * r2 * r2
-        du = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
-        dv = v * radial + p1 * (r2 + 2.0 * vv) + 2.0 * p2 * uv
-        ex, ey = fx * du + P[2] - obs_xy[n, 0], fy * dv + P[3] - obs_xy[n, 1]
-        e2 = ex * ex + ey * ey
-        total += s2 * np.log1p(e2 / s2)
-        w = np.sqrt(1.0 / (1.0 + e2 / s2))
-        r[n, 0], r[n, 1] = w * ex, w * ey
-        drad = k1 + 2.0 * k2 * r2
-        a = radial + 2.0 * u * u * drad + 2.0 * p1 * v + 6.0 * p2 * u
-        b = 2.0 * u * v * drad + 2.0 * p1 * u + 2.0 * p2 * v
-        cc = 2.0 * v * u * drad + 2.0 * p1 * u + 2.0 * p2 * v
-        d = radial + 2.0 * v * v * drad + 6.0 * p1 * v + 2.0 * p2 * u
-        fxz, fyz = fx * iz, fy * iz
-        JX[0, 0], JX[0, 1], JX[0, 2] = fxz * a, fxz * b, -fxz * (a * u + b * v)
-        JX[1, 0], JX[1, 1], JX[1, 2] = fyz * cc, fyz * d, -fyz * (cc * u + d * v)
-        for row in range(2):
-            j0, j1, j2 = JX[row, 0], JX[row, 1], JX[row, 2]
-            if pose_variable[i]:
-                # J_X @ -[Xc]x: the rotation columns, then the translation ones
-                Jc[n, row, 0] = w * (X1 * j2 - X2 * j1)
-                Jc[n, row, 1] = w * (X2 * j0 - X0 * j2)
-                Jc[n, row, 2] = w * (X0 * j1 - X1 * j0)
-                Jc[n, row, 3], Jc[n, row, 4], Jc[n, row, 5] = w * j0, w * j1, w * j2
-            else:
-                for col in range(6):
-                    Jc[n, row, col] = 0.0
-            for col in range(3):
-                Jp[n, row, col] = w * (j0 * R[i, 0, col] + j1 * R[i, 1, col] + j2 * R[i, 2, col])
-        if k:
-            JP[0, 0], JP[1, 0] = du, 0.0
-            JP[0, 1], JP[1, 1] = 0.0, dv
-            JP[0, 2], JP[1, 2] = 1.0, 0.0
-            JP[0, 3], JP[1, 3] = 0.0, 1.0
-            JP[0, 4], JP[1, 4] = fx * u * r2, fy * v * r2
-            JP[0, 5], JP[1, 5] = fx * u * r2 * r2, fy * v * r2 * r2
-            JP[0, 6], JP[1, 6] = fx * 2.0 * uv, fy * (r2 + 2.0 * vv)
-            JP[0, 7], JP[1, 7] = fx * (r2 + 2.0 * uu), fy * 2.0 * uv
+    N = len(obs_image)
+    partial = np.zeros(CHUNKS)
+    for chunk in prange(CHUNKS):
+        total = 0.0
+        for n in range(chunk * N // CHUNKS, (chunk + 1) * N // CHUNKS):
+            i, c = obs_image[n], image_camera[obs_image[n]]
+            X = points[obs_point[n]]
+            X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
+            X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
+            X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
+            P = unified[c]
+            fx, fy, k1, k2, p1, p2 = P[0], P[1], P[4], P[5], P[6], P[7]
+            iz = 1.0 / X2
+            u, v = X0 * iz, X1 * iz
+            uu, vv, uv = u * u, v * v, u * v
+            r2 = uu + vv
+            radial = 1.0 + k1 * r2 + k2 * r2 * r2
+            du = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
+            dv = v * radial + p1 * (r2 + 2.0 * vv) + 2.0 * p2 * uv
+            ex, ey = fx * du + P[2] - obs_xy[n, 0], fy * dv + P[3] - obs_xy[n, 1]
+            e2 = ex * ex + ey * ey
+            total += s2 * np.log1p(e2 / s2)
+            w = np.sqrt(1.0 / (1.0 + e2 / s2))
+            r[n, 0], r[n, 1] = w * ex, w * ey
+            drad = k1 + 2.0 * k2 * r2
+            a = radial + 2.0 * u * u * drad + 2.0 * p1 * v + 6.0 * p2 * u
+            b = 2.0 * u * v * drad + 2.0 * p1 * u + 2.0 * p2 * v
+            cc = 2.0 * v * u * drad + 2.0 * p1 * u + 2.0 * p2 * v
+            d = radial + 2.0 * v * v * drad + 6.0 * p1 * v + 2.0 * p2 * u
+            fxz, fyz = fx * iz, fy * iz
             for row in range(2):
-                for col in range(k):
-                    s = 0.0
-                    for q in range(8):
-                        s += JP[row, q] * maps[c, q, col]
-                    Jc[n, row, 6 + col] = w * s
-    return total
+                if row == 0:  # the row of ∂pixel/∂X_cam
+                    j0, j1, j2 = fxz * a, fxz * b, -fxz * (a * u + b * v)
+                else:
+                    j0, j1, j2 = fyz * cc, fyz * d, -fyz * (cc * u + d * v)
+                if pose_variable[i]:
+                    # J_X @ -[Xc]x: the rotation columns, then the translation ones
+                    Jc[n, row, 0] = w * (X1 * j2 - X2 * j1)
+                    Jc[n, row, 1] = w * (X2 * j0 - X0 * j2)
+                    Jc[n, row, 2] = w * (X0 * j1 - X1 * j0)
+                    Jc[n, row, 3], Jc[n, row, 4], Jc[n, row, 5] = w * j0, w * j1, w * j2
+                else:
+                    for col in range(6):
+                        Jc[n, row, col] = 0.0
+                for col in range(3):
+                    Jp[n, row, col] = w * (j0 * R[i, 0, col] + j1 * R[i, 1, col] + j2 * R[i, 2, col])
+            # ∂pixel/∂(fx, fy, cx, cy, k1, k2, p1, p2), through the camera's free-parameter map
+            for col in range(k):
+                m = maps[c, :, col]
+                Jc[n, 0, 6 + col] = w * (du * m[0] + m[2] + fx * u * r2 * (m[4] + r2 * m[5])
+                                         + fx * 2.0 * uv * m[6] + fx * (r2 + 2.0 * uu) * m[7])
+                Jc[n, 1, 6 + col] = w * (dv * m[1] + m[3] + fy * v * r2 * (m[4] + r2 * m[5])
+                                         + fy * (r2 + 2.0 * vv) * m[6] + fy * 2.0 * uv * m[7])
+        partial[chunk] = total
+    return _sum_in_order(partial)
 
 
-@njit(cache=True)
-def normal_equations(Jc, Jp, r, obs_cols, obs_pt, U, g_c, V, g_p, Wt):
+@njit(cache=True, parallel=True)
+def normal_equations(Jc, Jp, r, obs_cols, obs_pt, image_obs, image_starts, point_obs, point_starts,
+                     U, g_c, V, g_p, Wt):
     """Into U (n_c+1)², g_c (n_c+1,), V (n_p, 3, 3), g_p (n_p, 3) and Wᵀ = Jpᵀ Jc per observation
-    (N, 3, d; zero for fixed points), overwriting them."""
-    N, d = Jc.shape[0], Jc.shape[2]
+    (N, 3, d; zero for fixed points), overwriting them. ``image_obs[image_starts[i]:image_starts[i + 1]]``
+    are image i's observations (all with the same columns), summed per image first; likewise
+    ``point_obs`` per variable point."""
+    d = Jc.shape[2]
     n_c = len(g_c) - 1
+    n_img = len(image_starts) - 1
+    U_img = np.zeros((n_img, d, d))
+    g_img = np.zeros((n_img, d))
+    for i in prange(n_img):
+        for x in range(image_starts[i], image_starts[i + 1]):
+            n = image_obs[x]
+            for a in range(d):
+                if obs_cols[n, a] == n_c:
+                    continue
+                g_img[i, a] += Jc[n, 0, a] * r[n, 0] + Jc[n, 1, a] * r[n, 1]
+                for b in range(d):
+                    U_img[i, a, b] += Jc[n, 0, a] * Jc[n, 0, b] + Jc[n, 1, a] * Jc[n, 1, b]
+            if obs_pt[n] < 0:
+                Wt[n] = 0.0
     U[:] = 0.0
     g_c[:] = 0.0
-    V[:] = 0.0
-    g_p[:] = 0.0
-    for n in range(N):
-        cols = obs_cols[n]
-        for a in range(d):
-            ca = cols[a]
-            if ca == n_c:
-                continue
-            g_c[ca] += Jc[n, 0, a] * r[n, 0] + Jc[n, 1, a] * r[n, 1]
-            for b in range(d):
-                U[ca, cols[b]] += Jc[n, 0, a] * Jc[n, 0, b] + Jc[n, 1, a] * Jc[n, 1, b]
-        p = obs_pt[n]
-        if p < 0:
-            Wt[n] = 0.0
+    for i in range(n_img):
+        if image_starts[i] == image_starts[i + 1]:
             continue
-        for a in range(3):
-            g_p[p, a] += Jp[n, 0, a] * r[n, 0] + Jp[n, 1, a] * r[n, 1]
-            for b in range(3):
-                V[p, a, b] += Jp[n, 0, a] * Jp[n, 0, b] + Jp[n, 1, a] * Jp[n, 1, b]
+        cols = obs_cols[image_obs[image_starts[i]]]
+        for a in range(d):
+            if cols[a] == n_c:
+                continue
+            g_c[cols[a]] += g_img[i, a]
             for b in range(d):
-                Wt[n, a, b] = Jp[n, 0, a] * Jc[n, 0, b] + Jp[n, 1, a] * Jc[n, 1, b]
+                U[cols[a], cols[b]] += U_img[i, a, b]
+    for p in prange(len(V)):
+        V[p] = 0.0
+        g_p[p] = 0.0
+        for x in range(point_starts[p], point_starts[p + 1]):
+            n = point_obs[x]
+            for a in range(3):
+                g_p[p, a] += Jp[n, 0, a] * r[n, 0] + Jp[n, 1, a] * r[n, 1]
+                for b in range(3):
+                    V[p, a, b] += Jp[n, 0, a] * Jp[n, 0, b] + Jp[n, 1, a] * Jp[n, 1, b]
+                for b in range(d):
+                    Wt[n, a, b] = Jp[n, 0, a] * Jc[n, 0, b] + Jp[n, 1, a] * Jc[n, 1, b]
 
 
 @njit(cache=True)
-def _damped_inverse(V, lam):
-    """Inverse of V + λ·diag(max(diag V, 1e-9)) (3×3, by cofactors)."""
-    M = V.copy()
-    for q in range(3):
-        M[q, q] += lam * max(V[q, q], 1e-9)
-    a, b, c = M[0, 0], M[0, 1], M[0, 2]
-    d, e, f = M[1, 0], M[1, 1], M[1, 2]
-    g, h, i = M[2, 0], M[2, 1], M[2, 2]
-    out = np.empty((3, 3))
-    out[0, 0], out[0, 1], out[0, 2] = e * i - f * h, c * h - b * i, b * f - c * e
-    out[1, 0], out[1, 1], out[1, 2] = f * g - d * i, a * i - c * g, c * d - a * f
-    out[2, 0], out[2, 1], out[2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
-    det = a * out[0, 0] + b * out[1, 0] + c * out[2, 0]
-    return out / det
+def _damped_inverse(V, lam, out):
+    """out ← inverse of V + λ·diag(max(diag V, 1e-9)) (3×3, by cofactors)."""
+    a, b, c = V[0, 0] + lam * max(V[0, 0], 1e-9), V[0, 1], V[0, 2]
+    d, e, f = V[1, 0], V[1, 1] + lam * max(V[1, 1], 1e-9), V[1, 2]
+    g, h, i = V[2, 0], V[2, 1], V[2, 2] + lam * max(V[2, 2], 1e-9)
+    c00, c01, c02 = e * i - f * h, c * h - b * i, b * f - c * e
+    c10, c11, c12 = f * g - d * i, a * i - c * g, c * d - a * f
+    c20, c21, c22 = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * c00 + b * c10 + c * c20
+    out[0, 0], out[0, 1], out[0, 2] = c00 / det, c01 / det, c02 / det
+    out[1, 0], out[1, 1], out[1, 2] = c10 / det, c11 / det, c12 / det
+    out[2, 0], out[2, 1], out[2, 2] = c20 / det, c21 / det, c22 / det
 
 
 @njit(cache=True)
@@ -171,40 +198,17 @@ def _subtract_symmetric(S, r, c, v):
         S[r, r] -= 2.0 * v
 
 
-@njit(cache=True)
-def _shared_intrinsics_coupling(S, Z, W, pose, L, intr, k):
-    """A point's coupling terms of the intrinsics columns ``intr .. intr + k`` that all its ``L``
-    observations share, into the upper triangle of ``S``: with z = Σ_x Z_x and w = Σ_y W_y over the
-    intrinsics columns, the block pose_y × intr gets (zᵀ W_y)ᵀ (every ordered pair at once) and
-    intr × intr zᵀ w — O(L) where the pairs are O(L²)."""
-    z = np.zeros((3, k))
-    w = np.zeros((3, k))
-    for x in range(L):
-        for a in range(3):
-            for q in range(k):
-                z[a, q] += Z[x, a, 6 + q]
-                w[a, q] += W[x, a, 6 + q]
-    for q in range(k):
-        for s in range(k):
-            zw = z[0, q] * w[0, s] + z[1, q] * w[1, s] + z[2, q] * w[2, s]
-            _subtract_symmetric(S, intr + q, intr + s, 0.5 * zw)
-        for y in range(L):
-            if pose[y] < 0:
-                continue
-            for s in range(6):
-                S[pose[y] + s, intr + q] -= z[0, q] * W[y, 0, s] + z[1, q] * W[y, 1, s] + z[2, q] * W[y, 2, s]
-
-
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _complete_symmetric(S, U, lam, block=64):
     """S ← S + U + λ·diag(max(diag U, 1e-9)) on the upper triangle, then the lower one mirrored
     (in tiles, to stay in cache)."""
     n = len(S)
-    for a in range(n):
+    for a in prange(n):
         for b in range(a, n):
             S[a, b] += U[a, b]
         S[a, a] += lam * max(U[a, a], 1e-9)
-    for a0 in range(0, n, block):
+    for tile in prange((n + block - 1) // block):
+        a0 = tile * block
         for b0 in range(a0, n, block):
             for a in range(a0, min(a0 + block, n)):
                 for b in range(max(b0, a + 1), min(b0 + block, n)):
@@ -212,100 +216,245 @@ def _complete_symmetric(S, U, lam, block=64):
 
 
 @njit(cache=True)
-def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, lam, S, rhs, Vinv):
+def row_work(obs_cols, point_obs, point_starts, n_c):
+    """``reduced_system``'s work in a row of S (in pose blocks of 6 × 6; the last entry: the intrinsics
+    rows'), to balance its threads: per first column of a variable image's pose, one per observation
+    and one per pair x ≤ y of a point's observations whose lower pose column it is."""
+    work = np.zeros(n_c + 1)
+    for p in range(len(point_starts) - 1):
+        for x in range(point_starts[p], point_starts[p + 1]):
+            cols = obs_cols[point_obs[x]]
+            if len(cols) > 6 and cols[6] < n_c:
+                work[n_c] += 1.0
+            px = cols[0]
+            if px == n_c:
+                continue
+            work[px] += 1.0
+            for y in range(point_starts[p], point_starts[p + 1]):
+                py = obs_cols[point_obs[y], 0]
+                if py != n_c and (py > px or (py == px and y >= x)):
+                    work[px] += 1.0
+    return work
+
+
+def row_bounds(obs_cols, point_obs, point_starts, n_pose: int, n_c: int, parts: int) -> np.ndarray:
+    """Rows [bounds[k], bounds[k + 1]) of S's pose columns for ``parts`` threads, cut at pose blocks
+    where the cumulative ``row_work`` reaches each k/parts of the total; the last thread also fills the
+    intrinsics rows (from ``n_pose``). Any cut gives the same S."""
+    if parts <= 1 or n_pose == 0:
+        return np.array([0, n_pose], np.int64)
+    work = row_work(obs_cols, point_obs, point_starts, n_c)
+    cumulative = np.cumsum(work[:n_pose:6])
+    total = cumulative[-1] + work[n_c]
+    cuts = np.searchsorted(cumulative, total * np.arange(1, parts) / parts) * 6
+    return np.unique(np.r_[0, np.minimum(cuts, n_pose), n_pose]).astype(np.int64)
+
+
+@njit(cache=True, parallel=True)
+def reduced_system(U, g_c, V, g_p, Wt, obs_cols, point_obs, point_starts, lam, bounds, S, rhs, Vinv):
     """Into S (n_c, n_c), rhs (n_c,) and Vinv (n_p, 3, 3), overwriting them: the damped reduced
     camera system S dc = rhs, S = U + λD − Σ_p W_p V_p⁻¹ W_pᵀ, rhs = −(g_c − Σ_p W_p V_p⁻¹ g_p),
     and V_p⁻¹ (damped). ``point_obs[point_starts[p]:point_starts[p + 1]]`` are point p's observations.
 
-    Per point, only the blocks of observation pairs x ≤ y are formed (half of each x = y block,
-    which is symmetric), and only into S's upper triangle, mirrored at the end. An observation's
-    columns are two runs: its pose (6, absent when fixed) and its camera's free intrinsics, which
-    come after every pose column."""
-    n_p, d, n_c = len(V), Wt.shape[2], len(S)
-    k_max = d - 6
-    S[:] = 0.0
-    full_rhs = -g_c  # n_c + 1: the last is the discarded slot of fixed columns
-    L_max = 0
-    for p in range(n_p):
-        L_max = max(L_max, point_starts[p + 1] - point_starts[p])
-    Z = np.empty((L_max, 3, d))
-    W = np.empty((L_max, 3, d))
-    pose = np.empty(L_max, np.int64)  # first pose column, or -1
-    intr = np.empty(L_max, np.int64)  # first intrinsics column
-    n_intr = np.empty(L_max, np.int64)
-    for p in range(n_p):
-        Vi = _damped_inverse(V[p], lam)
-        Vinv[p] = Vi
-        vg0 = Vi[0, 0] * g_p[p, 0] + Vi[0, 1] * g_p[p, 1] + Vi[0, 2] * g_p[p, 2]
-        vg1 = Vi[1, 0] * g_p[p, 0] + Vi[1, 1] * g_p[p, 1] + Vi[1, 2] * g_p[p, 2]
-        vg2 = Vi[2, 0] * g_p[p, 0] + Vi[2, 1] * g_p[p, 1] + Vi[2, 2] * g_p[p, 2]
-        L = 0
-        for x in range(point_starts[p], point_starts[p + 1]):
-            n = point_obs[x]
-            cols = obs_cols[n]
-            k = 0
-            while k < k_max and cols[6 + k] < n_c:
-                k += 1
-            if cols[0] == n_c and k == 0:
-                continue  # a fixed image: the observation only adds to V
-            pose[L] = cols[0] if cols[0] < n_c else -1
-            intr[L] = cols[6] if k else 0
-            n_intr[L] = k
-            for q in range(d):
-                w0, w1, w2 = Wt[n, 0, q], Wt[n, 1, q], Wt[n, 2, q]
-                W[L, 0, q], W[L, 1, q], W[L, 2, q] = w0, w1, w2
-                full_rhs[cols[q]] += w0 * vg0 + w1 * vg1 + w2 * vg2
-                Z[L, 0, q] = Vi[0, 0] * w0 + Vi[0, 1] * w1 + Vi[0, 2] * w2
-                Z[L, 1, q] = Vi[1, 0] * w0 + Vi[1, 1] * w1 + Vi[1, 2] * w2
-                Z[L, 2, q] = Vi[2, 0] * w0 + Vi[2, 1] * w1 + Vi[2, 2] * w2
-            L += 1
-        shared = L > 0 and n_intr[0] > 0
-        for x in range(1, L):
-            shared = shared and intr[x] == intr[0] and n_intr[x] == n_intr[0]
-        if shared:  # one camera's intrinsics in every observation: its coupling sums over them first
-            _shared_intrinsics_coupling(S, Z, W, pose, L, intr[0], n_intr[0])
-        for x in range(L):
-            for y in range(x, L):
-                h = 0.5 if x == y else 1.0  # a diagonal block is symmetric: half of it, twice
-                px, py = pose[x], pose[y]
-                if px >= 0:
-                    for q in range(6):
-                        z0, z1, z2 = h * Z[x, 0, q], h * Z[x, 1, q], h * Z[x, 2, q]
-                        if py >= 0:
-                            for s in range(6):
-                                v = z0 * W[y, 0, s] + z1 * W[y, 1, s] + z2 * W[y, 2, s]
-                                if px < py:
-                                    S[px + q, py + s] -= v
-                                elif px > py:
-                                    S[py + s, px + q] -= v
-                                else:
-                                    _subtract_symmetric(S, px + q, py + s, v)
-                        if not shared:
-                            for s in range(n_intr[y]):
-                                S[px + q, intr[y] + s] -= (z0 * W[y, 0, 6 + s] + z1 * W[y, 1, 6 + s]
-                                                           + z2 * W[y, 2, 6 + s])
-                if shared:
-                    continue
-                for q in range(n_intr[x]):
-                    z0, z1, z2 = h * Z[x, 0, 6 + q], h * Z[x, 1, 6 + q], h * Z[x, 2, 6 + q]
-                    row = intr[x] + q
-                    if py >= 0:
-                        for s in range(6):
-                            S[py + s, row] -= z0 * W[y, 0, s] + z1 * W[y, 1, s] + z2 * W[y, 2, s]
-                    for s in range(n_intr[y]):
-                        _subtract_symmetric(S, row, intr[y] + s, z0 * W[y, 0, 6 + s] + z1 * W[y, 1, 6 + s]
-                                            + z2 * W[y, 2, 6 + s])
+    Only S's upper triangle is formed, and mirrored at the end. An observation's columns are two
+    runs: its pose (6, absent when fixed) and its camera's free intrinsics, which come after every
+    pose column (from ``bounds[-1]``). Thread k fills the pose rows [bounds[k], bounds[k + 1])
+    (``row_bounds``), going through the points seen in them; the last also the intrinsics rows."""
+    n_p, n_c = len(V), len(S)
+    for p in prange(n_p):
+        _damped_inverse(V[p], lam, Vinv[p])
+    full_rhs = np.empty(len(g_c))  # n_c + 1: the last is the discarded slot of fixed columns
+    parts = len(bounds) - 1
+    for part in prange(parts):
+        _pose_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, bounds[part], bounds[part + 1],
+                   S, full_rhs)
+        if part == parts - 1:
+            _intrinsics_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, bounds[-1], S, full_rhs)
     _complete_symmetric(S, U, lam)
     rhs[:] = full_rhs[:n_c]
 
 
 @njit(cache=True)
+def _gather(Wt, obs_cols, point_obs, start, stop, n_c, W, pose, intr, n_intr):
+    """A point's observations that touch S (a variable pose or free intrinsics): their Wᵀ blocks into
+    ``W``, first pose column (or -1), first intrinsics column and number; returns how many."""
+    d = Wt.shape[2]
+    L = 0
+    for x in range(start, stop):
+        n = point_obs[x]
+        cols = obs_cols[n]
+        k = 0
+        while k < d - 6 and cols[6 + k] < n_c:
+            k += 1
+        if cols[0] == n_c and k == 0:
+            continue  # a fixed image: the observation only adds to V
+        pose[L] = cols[0] if cols[0] < n_c else -1
+        intr[L] = cols[6] if k else 0
+        n_intr[L] = k
+        W[L] = Wt[n]
+        L += 1
+    return L
+
+
+@njit(cache=True)
+def _shares_intrinsics(intr, n_intr, L):
+    """Whether every one of the L observations has the same camera's free intrinsics."""
+    shared = L > 0 and n_intr[0] > 0
+    for x in range(1, L):
+        shared = shared and intr[x] == intr[0] and n_intr[x] == n_intr[0]
+    return shared
+
+
+@njit(cache=True)
+def _work_arrays(point_starts, d):
+    L_max = 0
+    for p in range(len(point_starts) - 1):
+        L_max = max(L_max, point_starts[p + 1] - point_starts[p])
+    return (np.empty((L_max, 3, d)), np.empty((L_max, 3, 6)), np.empty(L_max, np.int64),
+            np.empty(L_max, np.int64), np.empty(L_max, np.int64))
+
+
+@njit(cache=True)
+def _pose_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, lo, hi, S, full_rhs):
+    """``reduced_system``'s pose rows [lo, hi) of S's upper triangle and of the right-hand side: per
+    point, with Z_x = V⁻¹ W_xᵀ over the pose columns, the block of each observation pair x ≤ y (half of
+    an x = y block, which is symmetric) in the row of the lower pose column, and the pose × intrinsics
+    blocks; where every observation shares one camera's intrinsics, the latter as W_yᵀ V⁻¹ Σ_x W_x
+    over them (O(L), where the pairs are O(L²))."""
+    n_c, d = len(S), Wt.shape[2]
+    S[lo:hi] = 0.0
+    for q in range(lo, hi):
+        full_rhs[q] = -g_c[q]
+    W, Z, pose, intr, n_intr = _work_arrays(point_starts, d)
+    z = np.empty((3, d - 6))
+    for p in range(len(Vinv)):
+        seen = False
+        for x in range(point_starts[p], point_starts[p + 1]):
+            seen = seen or lo <= obs_cols[point_obs[x], 0] < hi
+        if not seen:
+            continue
+        Vi = Vinv[p]
+        L = _gather(Wt, obs_cols, point_obs, point_starts[p], point_starts[p + 1], n_c, W, pose, intr, n_intr)
+        vg0 = Vi[0, 0] * g_p[p, 0] + Vi[0, 1] * g_p[p, 1] + Vi[0, 2] * g_p[p, 2]
+        vg1 = Vi[1, 0] * g_p[p, 0] + Vi[1, 1] * g_p[p, 1] + Vi[1, 2] * g_p[p, 2]
+        vg2 = Vi[2, 0] * g_p[p, 0] + Vi[2, 1] * g_p[p, 1] + Vi[2, 2] * g_p[p, 2]
+        for x in range(L):
+            if pose[x] < 0:
+                continue
+            for q in range(6):
+                w0, w1, w2 = W[x, 0, q], W[x, 1, q], W[x, 2, q]
+                if lo <= pose[x] < hi:
+                    full_rhs[pose[x] + q] += w0 * vg0 + w1 * vg1 + w2 * vg2
+                Z[x, 0, q] = Vi[0, 0] * w0 + Vi[0, 1] * w1 + Vi[0, 2] * w2
+                Z[x, 1, q] = Vi[1, 0] * w0 + Vi[1, 1] * w1 + Vi[1, 2] * w2
+                Z[x, 2, q] = Vi[2, 0] * w0 + Vi[2, 1] * w1 + Vi[2, 2] * w2
+        shared = _shares_intrinsics(intr, n_intr, L)
+        if shared:
+            k, c0 = n_intr[0], intr[0]
+            _summed_intrinsics(W, L, Vi, k, z)
+            for y in range(L):
+                if lo <= pose[y] < hi:
+                    for q in range(k):
+                        for s in range(6):
+                            S[pose[y] + s, c0 + q] -= z[0, q] * W[y, 0, s] + z[1, q] * W[y, 1, s] + z[2, q] * W[y, 2, s]
+        for x in range(L):
+            for y in range(x, L):
+                h = 0.5 if x == y else 1.0  # a diagonal block is symmetric: half of it, twice
+                px, py = pose[x], pose[y]
+                if px >= 0 and py >= 0 and lo <= min(px, py) < hi:
+                    for q in range(6):
+                        z0, z1, z2 = h * Z[x, 0, q], h * Z[x, 1, q], h * Z[x, 2, q]
+                        for s in range(6):
+                            v = z0 * W[y, 0, s] + z1 * W[y, 1, s] + z2 * W[y, 2, s]
+                            if px < py:
+                                S[px + q, py + s] -= v
+                            elif px > py:
+                                S[py + s, px + q] -= v
+                            else:
+                                _subtract_symmetric(S, px + q, py + s, v)
+                if shared:
+                    continue
+                if px >= 0 and lo <= px < hi:  # pose x × intrinsics y: Z_x W_y
+                    for q in range(6):
+                        for s in range(n_intr[y]):
+                            S[px + q, intr[y] + s] -= h * (Z[x, 0, q] * W[y, 0, 6 + s] + Z[x, 1, q] * W[y, 1, 6 + s]
+                                                           + Z[x, 2, q] * W[y, 2, 6 + s])
+                if py >= 0 and lo <= py < hi:  # pose y × intrinsics x: (V⁻¹ W_x)ᵀ W_y = W_xᵀ Z_y
+                    for q in range(n_intr[x]):
+                        for s in range(6):
+                            S[py + s, intr[x] + q] -= h * (W[x, 0, 6 + q] * Z[y, 0, s] + W[x, 1, 6 + q] * Z[y, 1, s]
+                                                           + W[x, 2, 6 + q] * Z[y, 2, s])
+
+
+@njit(cache=True)
+def _summed_intrinsics(W, L, Vi, k, z):
+    """z = V⁻¹ Σ_x W_x over the first k intrinsics columns of the L observations."""
+    for q in range(k):
+        w0 = w1 = w2 = 0.0
+        for x in range(L):
+            w0 += W[x, 0, 6 + q]
+            w1 += W[x, 1, 6 + q]
+            w2 += W[x, 2, 6 + q]
+        z[0, q] = Vi[0, 0] * w0 + Vi[0, 1] * w1 + Vi[0, 2] * w2
+        z[1, q] = Vi[1, 0] * w0 + Vi[1, 1] * w1 + Vi[1, 2] * w2
+        z[2, q] = Vi[2, 0] * w0 + Vi[2, 1] * w1 + Vi[2, 2] * w2
+
+
+@njit(cache=True)
+def _intrinsics_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, n_pose, S, full_rhs):
+    """``reduced_system``'s intrinsics rows (from ``n_pose``) of S's upper triangle and of the
+    right-hand side: per point, the intrinsics × intrinsics blocks of its observation pairs, or where
+    every observation shares one camera's, (Σ_x W_x)ᵀ V⁻¹ Σ_y W_y over them."""
+    n_c, d = len(S), Wt.shape[2]
+    S[n_pose:] = 0.0
+    for q in range(n_pose, n_c):
+        full_rhs[q] = -g_c[q]
+    if n_pose == n_c:
+        return
+    W, Z, pose, intr, n_intr = _work_arrays(point_starts, d)
+    z = np.empty((3, d - 6))
+    for p in range(len(Vinv)):
+        L = _gather(Wt, obs_cols, point_obs, point_starts[p], point_starts[p + 1], n_c, W, pose, intr, n_intr)
+        Vi = Vinv[p]
+        vg0 = Vi[0, 0] * g_p[p, 0] + Vi[0, 1] * g_p[p, 1] + Vi[0, 2] * g_p[p, 2]
+        vg1 = Vi[1, 0] * g_p[p, 0] + Vi[1, 1] * g_p[p, 1] + Vi[1, 2] * g_p[p, 2]
+        vg2 = Vi[2, 0] * g_p[p, 0] + Vi[2, 1] * g_p[p, 1] + Vi[2, 2] * g_p[p, 2]
+        for x in range(L):
+            for q in range(n_intr[x]):
+                full_rhs[intr[x] + q] += W[x, 0, 6 + q] * vg0 + W[x, 1, 6 + q] * vg1 + W[x, 2, 6 + q] * vg2
+        if _shares_intrinsics(intr, n_intr, L):
+            k, c0 = n_intr[0], intr[0]
+            _summed_intrinsics(W, L, Vi, k, z)
+            for q in range(k):
+                for s in range(q, k):
+                    w0 = w1 = w2 = 0.0
+                    for x in range(L):
+                        w0 += W[x, 0, 6 + s]
+                        w1 += W[x, 1, 6 + s]
+                        w2 += W[x, 2, 6 + s]
+                    S[c0 + q, c0 + s] -= z[0, q] * w0 + z[1, q] * w1 + z[2, q] * w2
+            continue
+        for x in range(L):
+            for q in range(n_intr[x]):
+                w0, w1, w2 = W[x, 0, 6 + q], W[x, 1, 6 + q], W[x, 2, 6 + q]
+                z[0, q] = Vi[0, 0] * w0 + Vi[0, 1] * w1 + Vi[0, 2] * w2
+                z[1, q] = Vi[1, 0] * w0 + Vi[1, 1] * w1 + Vi[1, 2] * w2
+                z[2, q] = Vi[2, 0] * w0 + Vi[2, 1] * w1 + Vi[2, 2] * w2
+            for y in range(x, L):
+                h = 0.5 if x == y else 1.0
+                for q in range(n_intr[x]):
+                    for s in range(n_intr[y]):
+                        _subtract_symmetric(S, intr[x] + q, intr[y] + s, h * (
+                            z[0, q] * W[y, 0, 6 + s] + z[1, q] * W[y, 1, 6 + s] + z[2, q] * W[y, 2, 6 + s]))
+
+
+@njit(cache=True, parallel=True)
 def point_steps(Vinv, g_p, Wt, dc_full, obs_cols, point_obs, point_starts):
     """Back-substitution: dp_p = V_p⁻¹ (−g_p − Σ W_p dc)."""
     n_p, d = len(Vinv), Wt.shape[2]
     dp = np.empty((n_p, 3))
-    rhs = np.empty(3)
-    for p in range(n_p):
+    for p in prange(n_p):
+        rhs = np.empty(3)
         for s in range(3):
             rhs[s] = -g_p[p, s]
         for x in range(point_starts[p], point_starts[p + 1]):

@@ -145,6 +145,46 @@ def test_reduced_system_is_the_schur_complement_of_the_normal_equations(cameras)
     np.testing.assert_allclose(rhs, -(g[:n_c] - B @ Cinv @ g[n_c:]), rtol=1e-9, atol=1e-9 * np.abs(g).max())
 
 
+@pytest.mark.parametrize("cameras", [1, 2])
+def test_bundle_adjustment_does_not_depend_on_the_threads(cameras, monkeypatch):
+    """The reduced system is the same bit for bit whatever rows each thread fills, and a whole solve
+    the same on one thread as on all (the compiled loops' sums run in a fixed order)."""
+    import numba
+
+    import recon.sfm.ba as ba
+
+    X, R, t, unified = ring_scene(6, 300)
+    oi, op, xy = observe(X, R, t, unified, keep=0.9)
+    var = np.ones(6, bool)
+    var[0] = False
+
+    def problem():
+        return BAProblem(R.copy(), t.copy(), X + 0.01, np.repeat(unified[None], cameras, 0),
+                         [param_map(2, {"f", "k"})] * cameras, oi, op, xy, np.arange(6) % cameras, var)
+
+    p = problem()
+    lay = _layout(p)
+    buf = _Buffers.of(lay)
+    _linear_system(p, lay, 1.0, buf)
+    systems = []
+    for bounds in ([0, 30], [0, 6, 30], [0, 12, 18, 24, 30]):
+        lay.row_bounds = np.array(bounds, np.int64)
+        _reduced_system(lay, buf, 1e-3)
+        systems.append((buf.S.copy(), buf.rhs.copy()))
+    for S, rhs in systems[1:]:
+        assert np.array_equal(S, systems[0][0]) and np.array_equal(rhs, systems[0][1])
+    monkeypatch.setattr(ba, "PARALLEL_MIN_OBSERVATIONS", 0)
+    results = []
+    for threads in (1, numba.config.NUMBA_NUM_THREADS):
+        numba.set_num_threads(threads)
+        p = problem()
+        report = solve(p, BAOptions(max_iterations=5))
+        results.append((report.final_cost, p.R, p.t, p.points, p.unified))
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    for a, b in zip(results[0], results[1]):
+        assert np.array_equal(a, b)
+
+
 def test_principal_point_held_where_the_focal_length_explains_it():
     """A survey looking down at one tilt: the principal point's coordinate along the tilt is explained
     by the focal length (it would drift), and the mapper keeps it fixed; around a ring it is not."""
