@@ -210,7 +210,8 @@ class IncrementalMapper:
         pairs = _observation_pairs(L)
         n_p = len(pairs)
         rows = _dlt_rows(Rs, ts, uv)  # (T, L, 2, 4)
-        Xh = np.linalg.svd(np.concatenate([rows[:, pairs[:, 0]], rows[:, pairs[:, 1]]], axis=2))[2][..., -1, :]
+        normal = np.einsum("tlki,tlkj->tlij", rows, rows)  # (T, L, 4, 4): each observation's AᵀA
+        Xh = _null_vectors(normal[:, pairs[:, 0]] + normal[:, pairs[:, 1]])
         X = Xh[..., :3] / np.where(np.abs(Xh[..., 3:]) < 1e-12, 1e-12, Xh[..., 3:])  # (T, P, 3)
         errors, depths = self._obs_errors(model, np.repeat(X, L, axis=1).reshape(-1, 3),
                                           np.repeat(obs[:, None], n_p, axis=1).reshape(-1, 2))
@@ -229,7 +230,7 @@ class IncrementalMapper:
             refine = np.nonzero(valid.any(1) & (use.sum(1) == count))[0] if count > 2 else []
             if len(refine) == 0:
                 continue
-            Xr = np.linalg.svd(rows[refine][use[refine]].reshape(len(refine), 2 * count, 4))[2][:, -1]
+            Xr = _null_vectors(np.einsum("tl,tlij->tij", use[refine].astype(float), normal[refine]))
             finite = np.abs(Xr[:, 3]) >= 1e-12
             refine, Xr = refine[finite], Xr[finite, :3] / Xr[finite, 3:]
             if len(refine) == 0:  # every refined point at infinity
@@ -701,6 +702,12 @@ def _dlt_rows(Rs, ts, uv) -> np.ndarray:
     """The two DLT rows u·P₃ − P₁, v·P₃ − P₂ of each observation: (..., 2, 4) for (..., 3, 3) poses."""
     P = np.concatenate([Rs, ts[..., None]], axis=-1)
     return np.stack([uv[..., :1] * P[..., 2, :] - P[..., 0, :], uv[..., 1:] * P[..., 2, :] - P[..., 1, :]], axis=-2)
+
+
+def _null_vectors(normal: np.ndarray) -> np.ndarray:
+    """Unit vectors X minimising ‖A X‖ from the normal matrices AᵀA (..., 4, 4) of DLT systems: their
+    eigenvectors of the smallest eigenvalue (the last right singular vectors of A)."""
+    return np.linalg.eigh(normal)[1][..., :, 0]
 
 
 def _triangulate_two(n1, n2, R, t) -> np.ndarray:
