@@ -730,3 +730,19 @@ def _max_angles_deg(X: np.ndarray, centres: np.ndarray, mask: np.ndarray) -> np.
     cos = np.clip(rays @ rays.transpose(0, 2, 1), -1, 1)
     cos[~(mask[:, :, None] & mask[:, None, :])] = 1.0
     return np.degrees(np.arccos(cos.min(axis=(1, 2))))
+
+
+def load_compiled_loops() -> None:
+    """Load the mapper's compiled loops (Numba: its start-up, and the kernels from its cache, compiling
+    them into it the first time) by running them once on a toy problem of three images: start-up, as
+    importing pycolmap loads COLMAP's compiled code."""
+    build_tracks([2, 2], {(0, 1): np.array([[0, 0], [1, 1]])})
+    angles = np.radians([0.0, 10.0, 20.0])
+    R = np.stack([np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]]) for a in angles])
+    t = np.tile([0.0, 0.0, 4.0], (3, 1))
+    X = np.array([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-0.5, 0.5)])
+    unified = np.array([[500.0, 500.0, 320.0, 240.0, 0.0, 0.0, 0.0, 0.0]])
+    oi, op = np.repeat(np.arange(3), len(X)), np.tile(np.arange(len(X)), 3)
+    xy = project(np.einsum("nij,nj->ni", R[oi], X[op]) + t[oi], unified[0])
+    solve(BAProblem(R, t, X + 0.01, unified, [param_map(2, {"f", "k"})], oi, op, xy, np.zeros(3, np.int64),
+                    np.array([False, True, True])), BAOptions(max_iterations=2))

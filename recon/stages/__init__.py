@@ -33,8 +33,11 @@ class Stage:
         return getattr(importlib.import_module(f"recon.stages.{self.name}"), name)
 
     def load(self) -> None:
-        """Import the stage's module (start-up, which its wall time leaves out)."""
-        importlib.import_module(f"recon.stages.{self.name}")
+        """Import the stage's module and run its ``start_up()`` where it has one (loading compiled code):
+        start-up, which the stage's wall time leaves out."""
+        start_up = getattr(importlib.import_module(f"recon.stages.{self.name}"), "start_up", None)
+        if start_up is not None:
+            start_up()
 
     def run(self, ctx) -> dict:
         return self._function("run")(ctx)

@@ -9,14 +9,26 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
+import pycolmap
 
 from recon import ReconError
 from recon.camera.projection import from_unified, to_unified
 from recon.io.atomic import fsync_folder, write_json
 from recon.io.colmap_model import write_reconstruction
 from recon.sfm.clusters import clustered_sfm
-from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
+from recon.sfm.mapper import (
+    IncrementalMapper,
+    Model,
+    SfmInput,
+    SfmResult,
+    load_compiled_loops,
+)
 from recon.workspace import Workspace
+
+
+def start_up() -> None:
+    """The mapper's compiled loops, loaded before the stage's timer starts (``load_compiled_loops``)."""
+    load_compiled_loops()
 
 
 def clear(ws: Workspace) -> None:
@@ -66,8 +78,6 @@ def point_errors(model: Model, result: SfmResult, data: SfmInput) -> dict[int, f
 
 def to_pycolmap(model: Model, result: SfmResult, data: SfmInput, images, cameras):
     """A pycolmap.Reconstruction of one model (trivial rigs and frames, as COLMAP 4 writes them)."""
-    import pycolmap
-
     from recon.camera import MODEL_NAMES
 
     rec = pycolmap.Reconstruction()
