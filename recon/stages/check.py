@@ -63,7 +63,10 @@ def _map(database: Path, images: Path, out: Path, mapper: str = "incremental") -
 
 
 def _run_side(job: dict) -> dict:
-    """One COLMAP side, in a fresh process: wall time and this process's peak memory."""
+    """One COLMAP side, in a fresh process: wall time and this process's peak memory. Importing pycolmap
+    is start-up, left out of both times, as importing a stage's module is left out of ours."""
+    import pycolmap  # noqa: F401
+
     from recon.executor import peak_rss_mb
 
     start = time.perf_counter()
