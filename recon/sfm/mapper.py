@@ -736,7 +736,7 @@ def load_compiled_loops() -> None:
     """Load the mapper's compiled loops (Numba: its start-up, and the kernels from its cache, compiling
     them into it the first time) by running them once on a toy problem of three images: start-up, as
     importing pycolmap loads COLMAP's compiled code."""
-    build_tracks([2, 2], {(0, 1): np.array([[0, 0], [1, 1]])})
+    build_tracks([2, 2], {(0, 1): np.array([[0, 0], [1, 0]])})  # two keypoints of one image joined: split
     angles = np.radians([0.0, 10.0, 20.0])
     R = np.stack([np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]]) for a in angles])
     t = np.tile([0.0, 0.0, 4.0], (3, 1))
