@@ -186,36 +186,6 @@ def _reduced_system(lay: _Layout, buf: _Buffers, lam: float) -> None:
                    lay.row_bounds, buf.S, buf.rhs, buf.Vinv)
 
 
-def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
-    """For each camera of ``cameras``, the multiple correlation of each of its free intrinsics
-    (``p.param_maps[c]``'s columns) with its other free intrinsics, in the covariance of the whole
-    problem's estimate linearised at the current values (the camera's block of the inverse reduced
-    system): near 1 where another parameter explains it as well — a principal point against the focal
-    length in a survey looking down at one tilt — so the data does not fix it."""
-    lay = _layout(p)
-    buf = _Buffers.of(lay)
-    _linear_system(p, lay, options.loss_scale**2, buf)
-    factor = None
-    for lam in (1e-9, 1e-7, 1e-5):  # the scale gauge leaves the system singular in one direction: damp it
-        _reduced_system(lay, buf, lam)
-        try:
-            factor = cho_factor(buf.S, overwrite_a=True, check_finite=False)
-            break
-        except np.linalg.LinAlgError:
-            continue
-    if factor is None:  # no covariance to judge by: nothing looks explained by the rest
-        return {c: np.zeros(lay.intr_k[c]) for c in cameras}
-    out = {}
-    for c in cameras:
-        cols = lay.intr_col[c] + np.arange(lay.intr_k[c])
-        unit = np.zeros((lay.n_c, len(cols)))
-        unit[cols, np.arange(len(cols))] = 1.0
-        cov = cho_solve(factor, unit)[cols]
-        r2 = 1.0 - 1.0 / (np.diag(cov) * np.diag(np.linalg.inv(cov)))
-        out[c] = np.sqrt(np.clip(r2, 0.0, 1.0))
-    return out
-
-
 PARALLEL_MIN_OBSERVATIONS = 100_000  # smaller problems run the compiled loops on one thread
 
 
@@ -230,6 +200,37 @@ def _kernel_threads(n_observations: int):
         yield
     finally:
         set_num_threads(previous)
+
+
+def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
+    """For each camera of ``cameras``, the multiple correlation of each of its free intrinsics
+    (``p.param_maps[c]``'s columns) with its other free intrinsics, in the covariance of the whole
+    problem's estimate linearised at the current values (the camera's block of the inverse reduced
+    system): near 1 where another parameter explains it as well — a principal point against the focal
+    length in a survey looking down at one tilt — so the data does not fix it."""
+    with _kernel_threads(len(p.obs_image)):
+        lay = _layout(p)
+        buf = _Buffers.of(lay)
+        _linear_system(p, lay, options.loss_scale**2, buf)
+        factor = None
+        for lam in (1e-9, 1e-7, 1e-5):  # the scale gauge leaves the system singular in one direction: damp it
+            _reduced_system(lay, buf, lam)
+            try:
+                factor = cho_factor(buf.S, overwrite_a=True, check_finite=False)
+                break
+            except np.linalg.LinAlgError:
+                continue
+    if factor is None:  # no covariance to judge by: nothing looks explained by the rest
+        return {c: np.zeros(lay.intr_k[c]) for c in cameras}
+    out = {}
+    for c in cameras:
+        cols = lay.intr_col[c] + np.arange(lay.intr_k[c])
+        unit = np.zeros((lay.n_c, len(cols)))
+        unit[cols, np.arange(len(cols))] = 1.0
+        cov = cho_solve(factor, unit)[cols]
+        r2 = 1.0 - 1.0 / (np.diag(cov) * np.diag(np.linalg.inv(cov)))
+        out[c] = np.sqrt(np.clip(r2, 0.0, 1.0))
+    return out
 
 
 def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:
