@@ -326,7 +326,7 @@ def _pose_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, lo, hi, S,
     for q in range(lo, hi):
         full_rhs[q] = -g_c[q]
     W, Z, pose, intr, n_intr = _work_arrays(point_starts, d)
-    z = np.empty((3, d - 6))
+    w, z = np.empty((3, d - 6)), np.empty((3, d - 6))  # Σ W and V⁻¹ Σ W over shared intrinsics
     for p in range(len(Vinv)):
         seen = False
         for x in range(point_starts[p], point_starts[p + 1]):
@@ -351,7 +351,7 @@ def _pose_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, lo, hi, S,
         shared = _shares_intrinsics(intr, n_intr, L)
         if shared:
             k, c0 = n_intr[0], intr[0]
-            _summed_intrinsics(W, L, Vi, k, z)
+            _summed_intrinsics(W, L, Vi, k, w, z)
             for y in range(L):
                 if lo <= pose[y] < hi:
                     for q in range(k):
@@ -387,14 +387,15 @@ def _pose_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, lo, hi, S,
 
 
 @njit(cache=True)
-def _summed_intrinsics(W, L, Vi, k, z):
-    """z = V⁻¹ Σ_x W_x over the first k intrinsics columns of the L observations."""
+def _summed_intrinsics(W, L, Vi, k, w, z):
+    """w = Σ_x W_x and z = V⁻¹ w over the first k intrinsics columns of the L observations."""
     for q in range(k):
         w0 = w1 = w2 = 0.0
         for x in range(L):
             w0 += W[x, 0, 6 + q]
             w1 += W[x, 1, 6 + q]
             w2 += W[x, 2, 6 + q]
+        w[0, q], w[1, q], w[2, q] = w0, w1, w2
         z[0, q] = Vi[0, 0] * w0 + Vi[0, 1] * w1 + Vi[0, 2] * w2
         z[1, q] = Vi[1, 0] * w0 + Vi[1, 1] * w1 + Vi[1, 2] * w2
         z[2, q] = Vi[2, 0] * w0 + Vi[2, 1] * w1 + Vi[2, 2] * w2
@@ -412,7 +413,7 @@ def _intrinsics_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, n_po
     if n_pose == n_c:
         return
     W, Z, pose, intr, n_intr = _work_arrays(point_starts, d)
-    z = np.empty((3, d - 6))
+    w, z = np.empty((3, d - 6)), np.empty((3, d - 6))  # Σ W and V⁻¹ Σ W over shared intrinsics
     for p in range(len(Vinv)):
         L = _gather(Wt, obs_cols, point_obs, point_starts[p], point_starts[p + 1], n_c, W, pose, intr, n_intr)
         Vi = Vinv[p]
@@ -424,15 +425,10 @@ def _intrinsics_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, n_po
                 full_rhs[intr[x] + q] += W[x, 0, 6 + q] * vg0 + W[x, 1, 6 + q] * vg1 + W[x, 2, 6 + q] * vg2
         if _shares_intrinsics(intr, n_intr, L):
             k, c0 = n_intr[0], intr[0]
-            _summed_intrinsics(W, L, Vi, k, z)
+            _summed_intrinsics(W, L, Vi, k, w, z)
             for q in range(k):
                 for s in range(q, k):
-                    w0 = w1 = w2 = 0.0
-                    for x in range(L):
-                        w0 += W[x, 0, 6 + s]
-                        w1 += W[x, 1, 6 + s]
-                        w2 += W[x, 2, 6 + s]
-                    S[c0 + q, c0 + s] -= z[0, q] * w0 + z[1, q] * w1 + z[2, q] * w2
+                    S[c0 + q, c0 + s] -= z[0, q] * w[0, s] + z[1, q] * w[1, s] + z[2, q] * w[2, s]
             continue
         for x in range(L):
             for q in range(n_intr[x]):
