@@ -6,8 +6,9 @@
 A stage module is the only code that sees the run's ``Context`` and ``Workspace``: ``run(ctx) -> dict``
 loads its inputs through the workspace, calls the core (arrays and typed objects in and out, no paths),
 writes its outputs atomically and returns counts for the summary; ``clear(workspace)`` removes what it
-wrote; an optional ``start_up()`` loads compiled code before the stage's timer starts. The orchestrator (``recon.pipeline``) owns order, fingerprints, caching and resuming. A stage
-module is imported only when its stage is first called.
+wrote; an optional ``start_up()`` loads compiled code before the stage's timer starts. The orchestrator
+(``recon.pipeline``) owns order, fingerprints, caching and resuming. A stage module is imported only
+when its stage is first called.
 """
 
 from __future__ import annotations
