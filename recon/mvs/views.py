@@ -89,35 +89,62 @@ def _angle_weight(angle_deg: np.ndarray, lo: float = 5.0, hi: float = 30.0) -> n
 def select_sources(views: list[DenseView], points: dict[int, np.ndarray], num_sources: int = 5,
                    margin: float = 0.2) -> None:
     """Fill each view's ``sources`` (ranked by the triangulation-angle-weighted count of shared sparse
-    points, penalised by a scale ratio far from 1) and ``depth_range`` (1st–99th percentile of its
-    sparse points' depths, widened by ``margin``)."""
-    sets = [set(v.point_ids.tolist()) for v in views]
+    points, penalised by a scale ratio far from 1; at least 10 shared) and ``depth_range`` (1st–99th
+    percentile of its sparse points' depths, widened by ``margin``). Per view, every observation of
+    its points by another view is scored at once: the cost is Σ over points of (views seeing it)²."""
+    ids = np.array(sorted(points), np.int64)
+    X_all = np.stack([points[i] for i in ids]) if len(ids) else np.zeros((0, 3))
+    seen = []  # per view: the rows of X_all it observes, each once
+    for v in views:
+        wanted = np.unique(v.point_ids)
+        rows = np.minimum(np.searchsorted(ids, wanted), max(len(ids) - 1, 0))
+        seen.append(rows[ids[rows] == wanted] if len(ids) else np.zeros(0, np.int64))
+    # the observations sorted by point: for each point, the views that see it
+    obs_view = np.concatenate([np.full(len(r), k) for k, r in enumerate(seen)]) if views else np.zeros(0, np.int64)
+    obs_point = np.concatenate(seen) if views else np.zeros(0, np.int64)
+    order = np.argsort(obs_point, kind="stable")
+    obs_view = obs_view[order]
+    counts = np.bincount(obs_point, minlength=len(ids))
+    first = np.cumsum(counts) - counts
+    centres = np.stack([v.center for v in views]) if views else np.zeros((0, 3))
     for r, ref in enumerate(views):
-        ids = np.array(sorted(sets[r]))
-        if len(ids) == 0:
+        rows = seen[r]
+        if len(rows) == 0:
             continue
-        X = np.stack([points[i] for i in ids])
+        X = X_all[rows]
         depth = (X @ ref.R.T + ref.t)[:, 2]
         depth = depth[depth > 0]
         if len(depth) == 0:
             continue
         lo, hi = np.percentile(depth, 1), np.percentile(depth, 99)
         ref.depth_range = (lo * (1 - margin), hi * (1 + margin))
-        scores = []
-        for s, src in enumerate(views):
-            if s == r:
-                continue
-            shared = np.array(sorted(sets[r] & sets[s]))
-            if len(shared) < 10:
-                continue
-            Xs = np.stack([points[i] for i in shared])
-            a, b = Xs - ref.center, Xs - src.center
-            cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
-            angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
-            ratio = np.median(np.linalg.norm(b, axis=1) / np.linalg.norm(a, axis=1))
-            scale_penalty = min(ratio, 1 / ratio) ** 2
-            scores.append((float(_angle_weight(angle).sum() * scale_penalty), s))
-        ref.sources = [s for _, s in sorted(scores, reverse=True)[:num_sources]]
+        # every (other view, point of this view) it also sees
+        n = counts[rows]
+        local = np.repeat(np.arange(len(rows)), n)
+        src = obs_view[first[rows][local] + np.arange(int(n.sum())) - (np.cumsum(n) - n)[local]]
+        other = src != r
+        local, src = local[other], src[other]
+        a = X - ref.center  # per point of the reference
+        na = np.sqrt(np.einsum("ij,ij->i", a, a))[local]
+        a = a[local]
+        b = X[local] - centres[src]
+        nb = np.sqrt(np.einsum("ij,ij->i", b, b))
+        angle = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b) / (na * nb), -1, 1)))
+        shared = np.bincount(src, minlength=len(views))
+        weight = np.bincount(src, _angle_weight(angle), minlength=len(views))
+        # the median distance ratio per source view: the middle of its sorted ratios
+        ratio = nb / na
+        by_ratio = np.argsort(ratio)
+        view_key = src[by_ratio].astype(np.int16 if len(views) < 2**15 else np.int64)  # 16 bits: a radix sort
+        ratio = ratio[by_ratio[np.argsort(view_key, kind="stable")]]
+        start = np.cumsum(shared) - shared
+        candidates = np.flatnonzero(shared >= 10)
+        mid = start[candidates] + shared[candidates] // 2
+        median = np.where(shared[candidates] % 2 == 1, ratio[mid], (ratio[mid - 1] + ratio[mid]) / 2)
+        penalty = np.minimum(median, 1 / median) ** 2
+        score = weight[candidates] * penalty
+        ranked = np.lexsort((-candidates, -score))  # best first; ties: the later view first
+        ref.sources = candidates[ranked][:num_sources].tolist()
 
 
 def slanted_planes(view: DenseView, planes: list[tuple[np.ndarray, float]], points: dict[int, np.ndarray],
