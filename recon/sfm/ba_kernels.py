@@ -1,10 +1,9 @@
 """Compiled loops of the bundle adjuster (Numba): linearisation, normal equations, Schur complement.
 
-The loops run on Numba's threads (all cores unless ``NUMBA_NUM_THREADS`` says otherwise), and their
-results do not depend on how many there are: every thread writes its own entries (an image's, a
-point's, an observation's, or a range of the reduced system's rows), each entry is summed in the
-same order whatever the partition, and sums over observations are taken per fixed chunk
-(``CHUNKS``) and then added in order. Layouts (see ``recon.sfm.ba.solve``): an observation's
+The reduced camera system, the costliest loop, runs on Numba's threads (all cores unless
+``NUMBA_NUM_THREADS`` says otherwise), and its result does not depend on how many there are: each
+thread fills its own range of rows and every entry is summed in the same order whatever the
+partition. The other loops run on one thread. Layouts (see ``recon.sfm.ba.solve``): an observation's
 camera-side columns ``obs_cols[n]`` (6 pose columns, then its camera's free intrinsics) index the
 reduced camera system, with ``n_c`` a discarded slot for fixed ones; ``obs_pt[n]`` is its variable
 point or -1. Projection is ``recon.camera.projection``'s unified model; residuals are pixels,
@@ -15,8 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit, prange
-
-CHUNKS = 64  # fixed partition of the observations for the cost sums
 
 
 @njit(cache=True, error_model="numpy")
@@ -32,99 +29,83 @@ def _project_one(X0, X1, X2, P):
     return P[0] * du + P[2], P[1] * dv + P[3]
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def cauchy_cost(R, t, points, unified, obs_image, obs_point, obs_xy, image_camera, s2):
     """Σ s² log(1 + ‖r‖²/s²) over all observations."""
-    N = len(obs_image)
-    partial = np.zeros(CHUNKS)
-    for chunk in prange(CHUNKS):
-        total = 0.0
-        for n in range(chunk * N // CHUNKS, (chunk + 1) * N // CHUNKS):
-            i, p = obs_image[n], obs_point[n]
-            X = points[p]
-            X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
-            X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
-            X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
-            x, y = _project_one(X0, X1, X2, unified[image_camera[i]])
-            ex, ey = x - obs_xy[n, 0], y - obs_xy[n, 1]
-            total += s2 * np.log1p((ex * ex + ey * ey) / s2)
-        partial[chunk] = total
-    return _sum_in_order(partial)
-
-
-@njit(cache=True)
-def _sum_in_order(values):
     total = 0.0
-    for v in values:
-        total += v
+    for n in range(len(obs_image)):
+        i, p = obs_image[n], obs_point[n]
+        X = points[p]
+        X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
+        X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
+        X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
+        x, y = _project_one(X0, X1, X2, unified[image_camera[i]])
+        ex, ey = x - obs_xy[n, 0], y - obs_xy[n, 1]
+        total += s2 * np.log1p((ex * ex + ey * ey) / s2)
     return total
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def linearize(R, t, points, unified, maps, obs_image, obs_point, obs_xy, image_camera, pose_variable, s2,
               r, Jc, Jp):
     """Weighted residuals ``r`` (N, 2), camera-side Jacobians ``Jc`` (N, 2, 6 + k) — rotation δθ,
     translation, then the free intrinsics through ``maps`` (n_cameras, 8, k) — and point Jacobians
     ``Jp`` (N, 2, 3), written in place; returns the Cauchy cost."""
     k = maps.shape[2]
-    N = len(obs_image)
-    partial = np.zeros(CHUNKS)
-    for chunk in prange(CHUNKS):
-        total = 0.0
-        for n in range(chunk * N // CHUNKS, (chunk + 1) * N // CHUNKS):
-            i, c = obs_image[n], image_camera[obs_image[n]]
-            X = points[obs_point[n]]
-            X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
-            X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
-            X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
-            P = unified[c]
-            fx, fy, k1, k2, p1, p2 = P[0], P[1], P[4], P[5], P[6], P[7]
-            iz = 1.0 / X2
-            u, v = X0 * iz, X1 * iz
-            uu, vv, uv = u * u, v * v, u * v
-            r2 = uu + vv
-            radial = 1.0 + k1 * r2 + k2 * r2 * r2
-            du = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
-            dv = v * radial + p1 * (r2 + 2.0 * vv) + 2.0 * p2 * uv
-            ex, ey = fx * du + P[2] - obs_xy[n, 0], fy * dv + P[3] - obs_xy[n, 1]
-            e2 = ex * ex + ey * ey
-            total += s2 * np.log1p(e2 / s2)
-            w = np.sqrt(1.0 / (1.0 + e2 / s2))
-            r[n, 0], r[n, 1] = w * ex, w * ey
-            drad = k1 + 2.0 * k2 * r2
-            a = radial + 2.0 * u * u * drad + 2.0 * p1 * v + 6.0 * p2 * u
-            b = 2.0 * u * v * drad + 2.0 * p1 * u + 2.0 * p2 * v
-            cc = 2.0 * v * u * drad + 2.0 * p1 * u + 2.0 * p2 * v
-            d = radial + 2.0 * v * v * drad + 6.0 * p1 * v + 2.0 * p2 * u
-            fxz, fyz = fx * iz, fy * iz
-            for row in range(2):
-                if row == 0:  # the row of ∂pixel/∂X_cam
-                    j0, j1, j2 = fxz * a, fxz * b, -fxz * (a * u + b * v)
-                else:
-                    j0, j1, j2 = fyz * cc, fyz * d, -fyz * (cc * u + d * v)
-                if pose_variable[i]:
-                    # J_X @ -[Xc]x: the rotation columns, then the translation ones
-                    Jc[n, row, 0] = w * (X1 * j2 - X2 * j1)
-                    Jc[n, row, 1] = w * (X2 * j0 - X0 * j2)
-                    Jc[n, row, 2] = w * (X0 * j1 - X1 * j0)
-                    Jc[n, row, 3], Jc[n, row, 4], Jc[n, row, 5] = w * j0, w * j1, w * j2
-                else:
-                    for col in range(6):
-                        Jc[n, row, col] = 0.0
-                for col in range(3):
-                    Jp[n, row, col] = w * (j0 * R[i, 0, col] + j1 * R[i, 1, col] + j2 * R[i, 2, col])
-            # ∂pixel/∂(fx, fy, cx, cy, k1, k2, p1, p2), through the camera's free-parameter map
-            for col in range(k):
-                m = maps[c, :, col]
-                Jc[n, 0, 6 + col] = w * (du * m[0] + m[2] + fx * u * r2 * (m[4] + r2 * m[5])
-                                         + fx * 2.0 * uv * m[6] + fx * (r2 + 2.0 * uu) * m[7])
-                Jc[n, 1, 6 + col] = w * (dv * m[1] + m[3] + fy * v * r2 * (m[4] + r2 * m[5])
-                                         + fy * (r2 + 2.0 * vv) * m[6] + fy * 2.0 * uv * m[7])
-        partial[chunk] = total
-    return _sum_in_order(partial)
+    total = 0.0
+    for n in range(len(obs_image)):
+        i, c = obs_image[n], image_camera[obs_image[n]]
+        X = points[obs_point[n]]
+        X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
+        X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
+        X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
+        P = unified[c]
+        fx, fy, k1, k2, p1, p2 = P[0], P[1], P[4], P[5], P[6], P[7]
+        iz = 1.0 / X2
+        u, v = X0 * iz, X1 * iz
+        uu, vv, uv = u * u, v * v, u * v
+        r2 = uu + vv
+        radial = 1.0 + k1 * r2 + k2 * r2 * r2
+        du = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
+        dv = v * radial + p1 * (r2 + 2.0 * vv) + 2.0 * p2 * uv
+        ex, ey = fx * du + P[2] - obs_xy[n, 0], fy * dv + P[3] - obs_xy[n, 1]
+        e2 = ex * ex + ey * ey
+        total += s2 * np.log1p(e2 / s2)
+        w = np.sqrt(1.0 / (1.0 + e2 / s2))
+        r[n, 0], r[n, 1] = w * ex, w * ey
+        drad = k1 + 2.0 * k2 * r2
+        a = radial + 2.0 * u * u * drad + 2.0 * p1 * v + 6.0 * p2 * u
+        b = 2.0 * u * v * drad + 2.0 * p1 * u + 2.0 * p2 * v
+        cc = 2.0 * v * u * drad + 2.0 * p1 * u + 2.0 * p2 * v
+        d = radial + 2.0 * v * v * drad + 6.0 * p1 * v + 2.0 * p2 * u
+        fxz, fyz = fx * iz, fy * iz
+        for row in range(2):
+            if row == 0:  # the row of ∂pixel/∂X_cam
+                j0, j1, j2 = fxz * a, fxz * b, -fxz * (a * u + b * v)
+            else:
+                j0, j1, j2 = fyz * cc, fyz * d, -fyz * (cc * u + d * v)
+            if pose_variable[i]:
+                # J_X @ -[Xc]x: the rotation columns, then the translation ones
+                Jc[n, row, 0] = w * (X1 * j2 - X2 * j1)
+                Jc[n, row, 1] = w * (X2 * j0 - X0 * j2)
+                Jc[n, row, 2] = w * (X0 * j1 - X1 * j0)
+                Jc[n, row, 3], Jc[n, row, 4], Jc[n, row, 5] = w * j0, w * j1, w * j2
+            else:
+                for col in range(6):
+                    Jc[n, row, col] = 0.0
+            for col in range(3):
+                Jp[n, row, col] = w * (j0 * R[i, 0, col] + j1 * R[i, 1, col] + j2 * R[i, 2, col])
+        # ∂pixel/∂(fx, fy, cx, cy, k1, k2, p1, p2), through the camera's free-parameter map
+        for col in range(k):
+            m = maps[c, :, col]
+            Jc[n, 0, 6 + col] = w * (du * m[0] + m[2] + fx * u * r2 * (m[4] + r2 * m[5])
+                                     + fx * 2.0 * uv * m[6] + fx * (r2 + 2.0 * uu) * m[7])
+            Jc[n, 1, 6 + col] = w * (dv * m[1] + m[3] + fy * v * r2 * (m[4] + r2 * m[5])
+                                     + fy * (r2 + 2.0 * vv) * m[6] + fy * 2.0 * uv * m[7])
+    return total
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def normal_equations(Jc, Jp, r, obs_cols, obs_pt, image_obs, image_starts, point_obs, point_starts,
                      U, g_c, V, g_p, Wt):
     """Into U (n_c+1)², g_c (n_c+1,), V (n_p, 3, 3), g_p (n_p, 3) and Wᵀ = Jpᵀ Jc per observation
@@ -136,7 +117,7 @@ def normal_equations(Jc, Jp, r, obs_cols, obs_pt, image_obs, image_starts, point
     n_img = len(image_starts) - 1
     U_img = np.zeros((n_img, d, d))
     g_img = np.zeros((n_img, d))
-    for i in prange(n_img):
+    for i in range(n_img):
         for x in range(image_starts[i], image_starts[i + 1]):
             n = image_obs[x]
             for a in range(d):
@@ -159,7 +140,7 @@ def normal_equations(Jc, Jp, r, obs_cols, obs_pt, image_obs, image_starts, point
             g_c[cols[a]] += g_img[i, a]
             for b in range(d):
                 U[cols[a], cols[b]] += U_img[i, a, b]
-    for p in prange(len(V)):
+    for p in range(len(V)):
         V[p] = 0.0
         g_p[p] = 0.0
         for x in range(point_starts[p], point_starts[p + 1]):
@@ -444,12 +425,12 @@ def _intrinsics_rows(g_c, g_p, Wt, obs_cols, point_obs, point_starts, Vinv, n_po
                             z[0, q] * W[y, 0, 6 + s] + z[1, q] * W[y, 1, 6 + s] + z[2, q] * W[y, 2, 6 + s]))
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def point_steps(Vinv, g_p, Wt, dc_full, obs_cols, point_obs, point_starts):
     """Back-substitution: dp_p = V_p⁻¹ (−g_p − Σ W_p dc)."""
     n_p, d = len(Vinv), Wt.shape[2]
     dp = np.empty((n_p, 3))
-    for p in prange(n_p):
+    for p in range(n_p):
         rhs = np.empty(3)
         for s in range(3):
             rhs[s] = -g_p[p, s]
