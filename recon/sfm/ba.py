@@ -255,7 +255,7 @@ def _solve(p: BAProblem, options: BAOptions | None) -> BAReport:
 
     cost = cost_now()
     report = BAReport(cost, cost, 0, 0.0, [cost])
-    layout = (lay.pose_col, lay.intr_col, lay.intr_k, lay.pt_col)
+    layout = _StepLayout.of(lay)
     lam, nu = 1e-4, 2.0
     for iteration in range(options.max_iterations):
         _linear_system(p, lay, s2, buf)
@@ -278,7 +278,7 @@ def _solve(p: BAProblem, options: BAOptions | None) -> BAReport:
                 continue
             dp = point_steps(buf.Vinv, g_p, buf.Wt, np.r_[dc, 0.0], lay.obs_cols, lay.point_obs, lay.point_starts)
             saved = _parameters(p)
-            _apply(p, dc, dp, *layout)
+            _apply(p, dc, dp, layout)
             new_cost = cost_now()
             if np.isfinite(new_cost) and new_cost < cost:
                 # Nielsen's update from the gain ratio of actual to predicted decrease (the model's
@@ -326,7 +326,7 @@ def _extend_step(p: BAProblem, dc, dp, cost: float, layout, cost_now, doublings:
     scale = 1.0
     for _ in range(doublings):
         kept = _parameters(p)
-        _apply(p, scale * dc, scale * dp, *layout)
+        _apply(p, scale * dc, scale * dp, layout)
         trial = cost_now()
         if not trial < cost:
             _restore(p, kept)
@@ -335,17 +335,39 @@ def _extend_step(p: BAProblem, dc, dp, cost: float, layout, cost_now, doublings:
     return cost
 
 
-def _apply(p, dc, dp, pose_col, intr_col, intr_k, pt_col) -> None:
-    var = np.nonzero(pose_col >= 0)[0]
-    if len(var):
-        d = dc[pose_col[var, None] + np.arange(6)]
+@dataclass
+class _StepLayout:
+    """Where a step's entries go, computed once per solve: the variable images and their 6 columns
+    (rotation, translation), each camera's free intrinsics' columns, the variable points (None: all)."""
+
+    images: np.ndarray
+    pose_cols: np.ndarray
+    intrinsics: list[tuple[int, slice]]
+    points: np.ndarray | None
+
+    @classmethod
+    def of(cls, lay: _Layout) -> _StepLayout:
+        images = np.flatnonzero(lay.pose_col >= 0)
+        variable = lay.pt_col >= 0
+        intrinsics = [(int(c), slice(lay.intr_col[c], lay.intr_col[c] + lay.intr_k[c]))
+                      for c in np.flatnonzero(lay.intr_k)]
+        return cls(images, lay.pose_col[images, None] + np.arange(6), intrinsics,
+                   None if variable.all() else np.flatnonzero(variable))
+
+
+def _apply(p, dc, dp, layout: _StepLayout) -> None:
+    """Add the step (dc: camera side, dp: points) to the problem's variables; rotations as δθ on the left."""
+    if len(layout.images):
+        d = dc[layout.pose_cols]
         dR = rotations_from_vectors(d[:, :3])
-        p.R[var] = dR @ p.R[var]
-        p.t[var] = np.einsum("nij,nj->ni", dR, p.t[var]) + d[:, 3:]
-    for c in np.nonzero(intr_k)[0]:
-        p.unified[c] += p.param_maps[c] @ dc[intr_col[c] : intr_col[c] + intr_k[c]]
-    var = pt_col >= 0
-    p.points[var] += dp[pt_col[var]]
+        p.R[layout.images] = dR @ p.R[layout.images]
+        p.t[layout.images] = np.einsum("nij,nj->ni", dR, p.t[layout.images]) + d[:, 3:]
+    for c, cols in layout.intrinsics:
+        p.unified[c] += p.param_maps[c] @ dc[cols]
+    if layout.points is None:
+        p.points += dp
+    else:
+        p.points[layout.points] += dp
 
 
 def problem_from_reconstruction(rec, free_params: set[str]) -> tuple[BAProblem, list, list]:

@@ -89,8 +89,7 @@ def to_pycolmap(model: Model, result: SfmResult, data: SfmInput, images, cameras
             params=from_unified(cam.model_id, model.unified[c]), camera_id=cam.camera_id))
     for i in sorted(model.R):
         im = images[i]
-        image = pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id,
-                               points2D=pycolmap.Point2DList([pycolmap.Point2D(xy) for xy in data.keypoints[i]]))
+        image = pycolmap.Image(name=im.name, keypoints=data.keypoints[i], camera_id=im.camera_id, image_id=im.image_id)
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(model.R[i]), model.t[i])
         rec.add_image_with_trivial_frame(image, pose)
     errors = point_errors(model, result, data)
