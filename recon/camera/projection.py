@@ -94,18 +94,26 @@ def project(Xc: np.ndarray, unified: np.ndarray, jacobians: bool = False):
 def unproject(pixels: np.ndarray, unified: np.ndarray, iterations: int = 20) -> np.ndarray:
     """Normalised coordinates (N, 2) (x/z, y/z) of pixels; distortion inverted by Gauss-Newton."""
     pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
-    fx, fy, cx, cy = unified[:4]
-    uv = (pixels - [cx, cy]) / [fx, fy]
+    fx, fy, cx, cy, k1, k2, p1, p2 = unified
+    xd, yd = (pixels[:, 0] - cx) / fx, (pixels[:, 1] - cy) / fy  # the distorted normalised coordinates
     if not np.any(unified[4:]):
-        return uv
+        return np.stack([xd, yd], axis=1)
+    u, v = xd.copy(), yd.copy()
     for _ in range(iterations):
-        X = np.c_[uv, np.ones(len(uv))]
-        pix, J_X, _ = project(X, unified, jacobians=True)
-        (a, b), (c, d) = J_X[:, 0, :2].T, J_X[:, 1, :2].T  # the 2×2 systems, solved by Cramer's rule
-        ex, ey = (pixels - pix).T
-        det = a * d - b * c
-        step = np.stack([(d * ex - b * ey) / det, (a * ey - c * ex) / det], axis=1)
-        uv = uv + step
-        if np.abs(step).max() < 1e-14:
+        uu, vv, uv = u * u, v * v, u * v
+        r2 = uu + vv
+        radial = 1 + k1 * r2 + k2 * r2 * r2
+        ex = xd - (u * radial + 2 * p1 * uv + p2 * (r2 + 2 * uu))
+        ey = yd - (v * radial + p1 * (r2 + 2 * vv) + 2 * p2 * uv)
+        # the distortion's 2×2 Jacobian (symmetric: b is also ∂v'/∂u), solved by Cramer's rule
+        drad = k1 + 2 * k2 * r2
+        a = radial + 2 * uu * drad + 2 * p1 * v + 6 * p2 * u
+        b = 2 * uv * drad + 2 * p1 * u + 2 * p2 * v
+        d = radial + 2 * vv * drad + 6 * p1 * v + 2 * p2 * u
+        det = a * d - b * b
+        su, sv = (d * ex - b * ey) / det, (a * ey - b * ex) / det
+        u += su
+        v += sv
+        if max(np.abs(su).max(initial=0.0), np.abs(sv).max(initial=0.0)) < 1e-14:
             break
-    return uv
+    return np.stack([u, v], axis=1)
