@@ -71,7 +71,9 @@ class Visibility:
     """A model's points seen from the tracks' side: which tracks have a point (``has``) and, per
     image, how many of its keypoints see one in each cell of a 4×4 grid over the image (``cells``,
     (n_images, 16)). The mapper keeps it up to date as points come and go,
-    so that ranking the next images costs O(images), not O(observations), per registration."""
+    so that ranking the next images costs O(images), not O(observations), per registration. Also, per
+    track, how many registered observations it had when a retriangulation of the growing model last
+    tried it (``retried_with``)."""
 
     def __init__(self, tracks: Tracks, data: SfmInput, point_ids):
         self.tracks = tracks
@@ -83,6 +85,8 @@ class Visibility:
                             + np.clip(xy[:, 1] / size[:, 1] * 4, 0, 3).astype(np.int64))
         self.has = np.zeros(len(tracks.elements), bool)
         self.cells = np.zeros((n_images, 16), np.int64)
+        self.track_of_row = np.repeat(np.arange(len(tracks.elements)), np.diff(tracks.start))
+        self.retried_with = np.zeros(len(tracks.elements), np.int64)
         self.add(np.fromiter(point_ids, np.int64))
 
     def add(self, track_ids: np.ndarray) -> None:
@@ -202,10 +206,13 @@ class IncrementalMapper:
         obs = self.tracks.flat[flat_rows]  # (T, L, 2)
         images = obs[..., 0]
         Rs, ts = R_of[images], t_of[images]
-        uv = np.empty((n_t, L, 2))
-        for i in np.unique(images):
-            mine = images == i
-            uv[mine] = self._normalised(model, int(i), obs[..., 1][mine])
+        uv = np.empty((n_t * L, 2))
+        by_image = np.argsort(images.ravel(), kind="stable")
+        sorted_images = images.ravel()[by_image]
+        bounds = np.flatnonzero(np.diff(sorted_images)) + 1
+        for rows in np.split(by_image, bounds):  # per image, its observations in the group
+            uv[rows] = self._normalised(model, int(images.flat[rows[0]]), obs[..., 1].flat[rows])
+        uv = uv.reshape(n_t, L, 2)
         centres = -np.einsum("tlji,tlj->tli", Rs, ts)
         pairs = _observation_pairs(L)
         n_p = len(pairs)
@@ -422,8 +429,19 @@ class IncrementalMapper:
         tracks = np.unique(tr[tr >= 0])
         return self._triangulate(model, tracks[~self._triangulated(model)[tracks]])
 
-    def _retriangulate(self, model: Model) -> int:
-        return self._triangulate(model, np.nonzero(~self._triangulated(model))[0])
+    def _retriangulate(self, model: Model, growing: bool = False) -> int:
+        """Triangulate the tracks without a point. While the model grows (``growing``: after each global
+        BA), a track is tried again only if it has more registered observations than when the last such
+        retriangulation tried it: one that failed with the same observations is left to the final ones."""
+        vis = self._visibility(model)
+        candidates = np.flatnonzero(~vis.has)
+        if growing:
+            registered = np.zeros(self.n_images, bool)
+            registered[list(model.R)] = True
+            counts = np.bincount(vis.track_of_row, registered[self.tracks.flat[:, 0]], len(vis.has)).astype(np.int64)
+            candidates = candidates[counts[candidates] > vis.retried_with[candidates]]
+            vis.retried_with[candidates] = counts[candidates]
+        return self._triangulate(model, candidates)
 
     # --- bundle adjustment ----------------------------------------------------------------------
     def _problem(self, model: Model, variable: set[int] | None, fixed: set[int], maps: list[np.ndarray]):
@@ -581,7 +599,7 @@ class IncrementalMapper:
             self._triangulate_image(model, image)
             if len(model.R) >= self.opt.global_ba_growth * last_global:
                 self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
-                self._retriangulate(model)
+                self._retriangulate(model, growing=True)
                 last_global = len(model.R)
             else:
                 self._bundle_adjust(model, self._local_window(model, image), refine_intrinsics=False, fixed=fixed)
