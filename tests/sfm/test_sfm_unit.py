@@ -263,6 +263,32 @@ def test_triangulation_ignores_observations_joined_by_a_wrong_match():
     assert model.active[0].tolist() == [True] * 4 + [False] * 2
 
 
+def test_a_growing_model_retries_a_failed_track_only_once_it_has_new_observations(monkeypatch):
+    X, R, t, unified = ring_scene(6, 2)
+    unified = unified.copy()
+    unified[4] = 0.0
+    pix = np.stack([project(np.stack([R[i] @ X[k] + t[i] for k in range(2)]), unified) for i in range(6)])
+    pix[:, 1] += np.random.default_rng(0).uniform(-80, 80, (6, 2))  # track 1: no point fits its observations
+    matches = {(i, i + 1): np.array([[0, 0], [1, 1]], np.uint32) for i in range(5)}
+    data = SfmInput(list(pix), np.zeros(6, int), [2], unified[None], {})
+    mapper = IncrementalMapper(data, SfmOptions(min_tri_angle_deg=1.0))
+    mapper.tracks = build_tracks([2] * 6, matches)
+    tried = []
+    triangulate = mapper._triangulate
+    monkeypatch.setattr(mapper, "_triangulate", lambda model, tracks: tried.append(sorted(tracks)) or
+                        triangulate(model, tracks))
+    model = Model(unified[None].copy(), R={i: R[i] for i in range(4)}, t={i: t[i] for i in range(4)})
+    assert mapper._retriangulate(model, growing=True) == 1 and tried[-1] == [0, 1]
+    assert 0 in model.points and 1 not in model.points
+    mapper._retriangulate(model, growing=True)
+    assert tried[-1] == []  # track 1 failed with these observations: not tried again
+    model.R[4], model.t[4] = R[4], t[4]
+    mapper._retriangulate(model, growing=True)
+    assert tried[-1] == [1]  # a new registered observation: tried again
+    mapper._retriangulate(model)
+    assert tried[-1] == [1]  # the final retriangulations try every track without a point
+
+
 def test_structureless_registration_from_2d2d_matches_only():
     X, R, t, unified = ring_scene(4, 400, seed=3)
     rng = np.random.default_rng(4)
