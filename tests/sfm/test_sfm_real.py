@@ -82,8 +82,11 @@ def test_sceaux(data_dir, pipeline_runs):
 
 
 def test_lund_street_in_one_model(data_dir, pipeline_runs):
-    # forward motion along a street of repeated façades (COLMAP registers 2 of 29 in the issue)
-    ws = pipeline_runs(_images(data_dir, "lund_street"), "lund_street")
+    # forward motion along a street of repeated façades (COLMAP registers 2 of 29 in the issue); a walk
+    # is a sequence, so its pairs are the sequential ones, 10 neighbours on each side (235 of the 406:
+    # matching took 78 s of the exhaustive run's 110 s; bench/sfm_vs_colmap.py runs the default)
+    ws = pipeline_runs(_images(data_dir, "lund_street"), "lund_street_sequential",
+                       overrides=["pairs.method=sequential", "pairs.loop_closure=false"])
     counts = _summary(ws)
     assert counts["registered"] == 29 and counts["models"] == 1 and counts["mean_reprojection_error"] <= 0.6
 
