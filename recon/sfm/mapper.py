@@ -85,7 +85,6 @@ class Visibility:
                             + np.clip(xy[:, 1] / size[:, 1] * 4, 0, 3).astype(np.int64))
         self.has = np.zeros(len(tracks.elements), bool)
         self.cells = np.zeros((n_images, 16), np.int64)
-        self.track_of_row = np.repeat(np.arange(len(tracks.elements)), np.diff(tracks.start))
         self.retried_with = np.zeros(len(tracks.elements), np.int64)
         self.add(np.fromiter(point_ids, np.int64))
 
@@ -438,7 +437,8 @@ class IncrementalMapper:
         if growing:
             registered = np.zeros(self.n_images, bool)
             registered[list(model.R)] = True
-            counts = np.bincount(vis.track_of_row, registered[self.tracks.flat[:, 0]], len(vis.has)).astype(np.int64)
+            counts = np.bincount(self.tracks.track_of_row, registered[self.tracks.flat[:, 0]],
+                                 len(vis.has)).astype(np.int64)
             candidates = candidates[counts[candidates] > vis.retried_with[candidates]]
             vis.retried_with[candidates] = counts[candidates]
         return self._triangulate(model, candidates)

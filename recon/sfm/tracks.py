@@ -8,6 +8,7 @@ would put two keypoints of one image into one track (a compiled union-find, ``_c
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numba import njit
@@ -26,6 +27,11 @@ class Tracks:
     slot_of_keypoint: list[np.ndarray]
     flat: np.ndarray  # (M, 2) int64
     start: np.ndarray  # (n_tracks + 1,) int64
+
+    @cached_property
+    def track_of_row(self) -> np.ndarray:
+        """(M,) the track of each row of ``flat``."""
+        return np.repeat(np.arange(len(self.start) - 1), np.diff(self.start))
 
     def gather(self, tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows of ``flat`` of the given tracks, in order, and which of ``tracks`` each row is of."""
@@ -144,11 +150,11 @@ def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], n
     nodes = np.concatenate(groups_nodes).astype(np.int64)
     imgs = node_image[nodes]
     flat = np.stack([imgs, nodes - offsets[imgs]], axis=1).astype(np.int64)
-    track_of = np.repeat(np.arange(len(sizes)), sizes)
+    tracks = Tracks([flat[a:b] for a, b in zip(start[:-1], start[1:])], of_keypoint, slot_of_keypoint, flat, start)
+    track_of = tracks.track_of_row
     slot = np.arange(len(nodes)) - start[track_of]
     for i in np.unique(imgs):
         mine = imgs == i
         of_keypoint[i][flat[mine, 1]] = track_of[mine]
         slot_of_keypoint[i][flat[mine, 1]] = slot[mine]
-    elements = [flat[a:b] for a, b in zip(start[:-1], start[1:])]
-    return Tracks(elements, of_keypoint, slot_of_keypoint, flat, start)
+    return tracks
