@@ -25,7 +25,7 @@ demo: install
 	$(VENV)/bin/recon info out/demo
 
 test: install
-	$(PY) -m pytest -q -ra
+	$(PY) -m pytest -q -ra -n 2 --dist loadgroup
 
 clean:
 	rm -rf out .pytest_cache

@@ -16,6 +16,16 @@ ROOT = Path(__file__).resolve().parent.parent
 
 SAMPLE = ROOT / "datasets" / "temple_sparse_ring"
 
+# `make test` runs the suite in two processes (pytest-xdist, `--dist loadgroup`). Each module is one
+# group, so its module fixtures are computed once; modules that share ``pipeline_runs`` keys share one.
+SHARED_RUNS = {"tests/features/test_real_data.py": "real_sfm_runs", "tests/sfm/test_sfm_real.py": "real_sfm_runs"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.path.relative_to(ROOT).as_posix()
+        item.add_marker(pytest.mark.xdist_group(SHARED_RUNS.get(module, module)))
+
 
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
