@@ -25,7 +25,7 @@ demo: install
 	$(VENV)/bin/recon info out/demo
 
 test: install
-	$(PY) -m pytest -q -ra -n 2 --dist loadgroup
+	$(PY) -m pytest -q -ra -n 2 --dist loadgroup --no-loadscope-reorder
 
 clean:
 	rm -rf out .pytest_cache

@@ -16,15 +16,22 @@ ROOT = Path(__file__).resolve().parent.parent
 
 SAMPLE = ROOT / "datasets" / "temple_sparse_ring"
 
-# `make test` runs the suite in two processes (pytest-xdist, `--dist loadgroup`). Each module is one
-# group, so its module fixtures are computed once; modules that share ``pipeline_runs`` keys share one.
+# `make test` runs the suite in two processes (pytest-xdist, `--dist loadgroup --no-loadscope-reorder`).
+# Each module is one group, so its module fixtures are computed once; modules that share
+# ``pipeline_runs`` keys share one. The longest groups (a cold run on 2 cores: 172, 145, 89, 59 s)
+# are handed out first, so that no process is left with a long one at the end.
 SHARED_RUNS = {"tests/features/test_real_data.py": "real_sfm_runs", "tests/sfm/test_sfm_real.py": "real_sfm_runs"}
+LONGEST_FIRST = ("tests/mvs/test_dense.py", "real_sfm_runs", "tests/test_faults.py", "tests/test_pipeline.py")
 
 
 def pytest_collection_modifyitems(config, items):
+    group = {}
     for item in items:
         module = item.path.relative_to(ROOT).as_posix()
-        item.add_marker(pytest.mark.xdist_group(SHARED_RUNS.get(module, module)))
+        group[item] = SHARED_RUNS.get(module, module)
+        item.add_marker(pytest.mark.xdist_group(group[item]))
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(group[item], len(rank)))  # stable: the rest keep their order
 
 
 @pytest.fixture(scope="session")
