@@ -5,7 +5,7 @@
 1. View graph: the relative rotation of each verified pair from its essential matrix (its verified
    fundamental or essential matrix through the current intrinsics, else estimated from its
    inliers), refined on the inliers it keeps (robust Sampson error); pairs with fewer than
-   ``global_min_pair_inliers`` inliers in front left out.
+   ``global_min_pair_inliers`` inliers of the refined pose in front left out.
 2. Rotation averaging: the maximum spanning tree (weights: inliers) gives a first estimate, then
    iteratively reweighted least squares on the tangent-space residuals of all pairs (an L1 start,
    then Geman–McClure weights, as Chatterjee and Govindu). Pairs whose rotation then disagrees by
@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from recon.camera.projection import unproject
 from recon.config import SfmOptions
+from recon.geometry import skew
 from recon.geometry.two_view import refine_relative_poses, sampson_errors
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 from recon.sfm.tracks import build_tracks
@@ -78,14 +79,16 @@ def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, ma
     within ``max_error_px`` (Sampson) are the pair's inliers; the decomposition most of them lie in front
     of starts a robust refinement of the 5-dof pose on up to ``REFINE_POINTS`` of them, all pairs at once
     (``refine_relative_poses``, Cauchy at 1 px): a minimal-sample or linear E is not the best fit of its
-    inliers. ``normalised``: ``normalised_keypoints(data, unified)``, to share its unprojections."""
+    inliers. The pair's inliers are then those of the refined pose, and the pair is kept where at least
+    ``min_inliers`` of them lie in front. ``normalised``: ``normalised_keypoints(data, unified)``, to
+    share its unprojections."""
     normalised = normalised or normalised_keypoints(data, unified)
 
     def K(params, i):
         fx, fy, cx, cy = params[data.image_camera[i], :4]
         return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
-    found = []  # (pair, inlier points 1, 2, start R, start t, focal, inliers in front, inlier rows)
+    found = []  # (pair, all matches' points 1, 2, inlier rows, start R, start t, focal)
     for (i, j), g in sorted(data.geometries.items()):
         if len(g.inliers) < min_inliers:
             continue
@@ -105,44 +108,62 @@ def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, ma
         inliers = np.flatnonzero(np.abs(sampson_errors(E, n1, n2)) < max_error_px / focal)
         if len(inliers) < min_inliers:
             continue
-        n1, n2 = n1[inliers], n2[inliers]
-        R, t, count = _pose_in_front(E, n1, n2)
+        R, t, count = _pose_in_front(E, n1[inliers], n2[inliers])
         if count >= min_inliers:
-            found.append(((i, j), n1, n2, R, t, focal, count, inliers))
+            found.append(((i, j), n1, n2, inliers, R, t, focal))
+    # The pair's inliers (the matches the positioning uses) and its count (its weight in the averaging)
+    # are those of the refined pose, which is the rotation the pair is averaged with.
+    Rs, ts = _refined([(f[1][f[3]], f[2][f[3]], f[4], f[5], f[6]) for f in found])
+    found = [(f[0], f[1], f[2], np.flatnonzero(np.abs(sampson_errors(skew(t) @ R, f[1], f[2])) < max_error_px / f[6]),
+              R, t) for f, R, t in zip(found, Rs, ts)]
     out = {}
-    for chunk in range(0, len(found), REFINE_CHUNK):
-        part = found[chunk: chunk + REFINE_CHUNK]
-        pick = [np.linspace(0, len(f[1]) - 1, REFINE_POINTS).round().astype(int) for f in part]
-        Rs, _ = refine_relative_poses(np.stack([f[1][k] for f, k in zip(part, pick)]),
-                                      np.stack([f[2][k] for f, k in zip(part, pick)]),
-                                      np.stack([f[3] for f in part]), np.stack([f[4] for f in part]),
-                                      np.array([1.0 / f[5] for f in part]))
-        out.update({f[0]: (R, f[6], f[7]) for f, R in zip(part, Rs)})
+    for pair, n1, n2, inliers, R, t in found:
+        count = _count_in_front(R, t, n1[inliers], n2[inliers]) if len(inliers) >= min_inliers else 0
+        if count >= min_inliers:
+            out[pair] = (R, count, inliers)
     return out
 
 
-def _pose_in_front(E: np.ndarray, x1: np.ndarray, x2: np.ndarray,
-                   sample: int = 200) -> tuple[np.ndarray, np.ndarray, int]:
-    """The pose (R, unit t) of the decomposition of E that puts most correspondences (normalised, up
-    to ``sample`` of them, evenly spaced) in front of both cameras, and that count scaled to all."""
+def _refined(problems: list) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations and unit translations of relative poses (n1, n2, start R, start t, focal) refined on up
+    to ``REFINE_POINTS`` of their correspondences (evenly spaced), ``REFINE_CHUNK`` problems at once."""
+    Rs, ts = [np.zeros((0, 3, 3))], [np.zeros((0, 3))]
+    for chunk in range(0, len(problems), REFINE_CHUNK):
+        part = problems[chunk: chunk + REFINE_CHUNK]
+        pick = [np.linspace(0, len(f[0]) - 1, REFINE_POINTS).round().astype(int) for f in part]
+        R, t = refine_relative_poses(np.stack([f[0][k] for f, k in zip(part, pick)]),
+                                     np.stack([f[1][k] for f, k in zip(part, pick)]),
+                                     np.stack([f[2] for f in part]), np.stack([f[3] for f in part]),
+                                     np.array([1.0 / f[4] for f in part]))
+        Rs.append(R)
+        ts.append(t)
+    return np.concatenate(Rs), np.concatenate(ts)
+
+
+def _pose_in_front(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """The pose (R, unit t) of the decomposition of E that puts most correspondences (normalised) in
+    front of both cameras, and that count (``_count_in_front``)."""
+    R1, R2, t = cv2.decomposeEssentialMat(E)
+    counts = [(_count_in_front(R, tt.ravel(), x1, x2), k, R, tt.ravel())
+              for k, (R, tt) in enumerate(((R1, t), (R1, -t), (R2, t), (R2, -t)))]
+    count, _, R, t = max(counts, key=lambda c: (c[0], -c[1]))  # the first of equal counts
+    return R, t, count
+
+
+def _count_in_front(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray, sample: int = 200) -> int:
+    """How many correspondences (normalised) the pose (R, t) puts in front of both cameras, counted on
+    up to ``sample`` of them (evenly spaced) and scaled to all."""
     step = max(1, len(x1) // sample)
     a = np.c_[x1[::step], np.ones(len(x1[::step]))]
     b = np.c_[x2[::step], np.ones(len(x2[::step]))]
-    R1, R2, t = cv2.decomposeEssentialMat(E)
-    best, best_count = (R1, t.ravel()), -1
-    for R, tt in ((R1, t), (R1, -t), (R2, t), (R2, -t)):
-        # depths z1, z2 with z2 b = z1 R a + t, least squares per correspondence
-        Ra = a @ R.T
-        A = np.stack([Ra, -b], axis=2)  # (n, 3, 2)
-        AtA = np.einsum("nki,nkj->nij", A, A)
-        Atb = -np.einsum("nki,k->ni", A, tt.ravel())
-        det = AtA[:, 0, 0] * AtA[:, 1, 1] - AtA[:, 0, 1] * AtA[:, 1, 0]
-        z1 = (AtA[:, 1, 1] * Atb[:, 0] - AtA[:, 0, 1] * Atb[:, 1]) / np.where(det == 0, 1e-18, det)
-        z2 = (AtA[:, 0, 0] * Atb[:, 1] - AtA[:, 1, 0] * Atb[:, 0]) / np.where(det == 0, 1e-18, det)
-        count = int(((z1 > 0) & (z2 > 0)).sum())
-        if count > best_count:
-            best, best_count = (R, tt.ravel()), count
-    return best[0], best[1], int(round(best_count * len(x1) / max(len(a), 1)))
+    # depths z1, z2 with z2 b = z1 R a + t, least squares per correspondence
+    A = np.stack([a @ R.T, -b], axis=2)  # (n, 3, 2)
+    AtA = np.einsum("nki,nkj->nij", A, A)
+    Atb = -np.einsum("nki,k->ni", A, t)
+    det = AtA[:, 0, 0] * AtA[:, 1, 1] - AtA[:, 0, 1] * AtA[:, 1, 0]
+    z1 = (AtA[:, 1, 1] * Atb[:, 0] - AtA[:, 0, 1] * Atb[:, 1]) / np.where(det == 0, 1e-18, det)
+    z2 = (AtA[:, 0, 0] * Atb[:, 1] - AtA[:, 1, 0] * Atb[:, 0]) / np.where(det == 0, 1e-18, det)
+    return int(round(((z1 > 0) & (z2 > 0)).sum() * len(x1) / max(len(a), 1)))
 
 
 def average_rotations(n: int, pairs: dict, iterations: int = 100, sigma_deg: float = 5.0):
