@@ -113,11 +113,10 @@ def relative_rotations(data: SfmInput, unified: np.ndarray, min_inliers: int, ma
             found.append(((i, j), n1, n2, inliers, R, t, focal))
     # The pair's inliers (the matches the positioning uses) and its count (its weight in the averaging)
     # are those of the refined pose, which is the rotation the pair is averaged with.
-    Rs, ts = _refined([(f[1][f[3]], f[2][f[3]], f[4], f[5], f[6]) for f in found])
-    found = [(f[0], f[1], f[2], np.flatnonzero(np.abs(sampson_errors(skew(t) @ R, f[1], f[2])) < max_error_px / f[6]),
-              R, t) for f, R, t in zip(found, Rs, ts)]
+    Rs, ts = _refined([(n1[inliers], n2[inliers], R, t, focal) for _, n1, n2, inliers, R, t, focal in found])
     out = {}
-    for pair, n1, n2, inliers, R, t in found:
+    for (pair, n1, n2, _, _, _, focal), R, t in zip(found, Rs, ts):
+        inliers = np.flatnonzero(np.abs(sampson_errors(skew(t) @ R, n1, n2)) < max_error_px / focal)
         count = _count_in_front(R, t, n1[inliers], n2[inliers]) if len(inliers) >= min_inliers else 0
         if count >= min_inliers:
             out[pair] = (R, count, inliers)
