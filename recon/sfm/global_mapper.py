@@ -389,7 +389,7 @@ class GlobalMapper:
         in_part = np.zeros(self.n_images, bool)
         in_part[part] = True
         rows = np.nonzero(in_part[tracks.flat[:, 0]])[0]
-        owner = np.searchsorted(tracks.start, rows, side="right") - 1
+        owner = tracks.track_of_row[rows]
         seen = np.bincount(owner, minlength=len(tracks.elements))
         keep = seen[owner] >= 2
         rows, owner = rows[keep], owner[keep]
