@@ -186,32 +186,42 @@ class IncrementalMapper:
         rows, owner = rows[reg], owner[reg]
         counts = np.bincount(owner, minlength=len(tracks))
         first = np.cumsum(counts) - counts
-        R_of = np.zeros((self.n_images, 3, 3))  # the registered poses by image index
-        t_of = np.zeros((self.n_images, 3))
-        for i in model.R:
-            R_of[i], t_of[i] = model.R[i], model.t[i]
+        R_of, t_of = self._pose_table(model)
+        uv = self._normalised_elements(model, self.tracks.flat[rows])
         made = 0
         for L in np.unique(counts[counts >= 2]):
             mine = np.nonzero(counts == L)[0]
-            group_rows = rows[first[mine][:, None] + np.arange(L)]  # (T, L) rows of tracks.flat
-            made += self._triangulate_group(model, tracks[mine], group_rows, R_of, t_of)
+            at = first[mine][:, None] + np.arange(L)  # (T, L) positions in rows
+            made += self._triangulate_group(model, tracks[mine], rows[at], uv[at], R_of, t_of)
         return made
 
-    def _triangulate_group(self, model: Model, tracks: np.ndarray, flat_rows: np.ndarray, R_of: np.ndarray,
-                           t_of: np.ndarray) -> int:
+    def _pose_table(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
+        """The registered poses by image index, (n_images, 3, 3) and (n_images, 3); zero elsewhere."""
+        R_of = np.zeros((self.n_images, 3, 3))
+        t_of = np.zeros((self.n_images, 3))
+        for i in model.R:
+            R_of[i], t_of[i] = model.R[i], model.t[i]
+        return R_of, t_of
+
+    def _normalised_elements(self, model: Model, elements: np.ndarray) -> np.ndarray:
+        """``_normalised`` of (image index, keypoint index) rows, (n, 2), one call per image."""
+        uv = np.empty((len(elements), 2))
+        by_image = np.argsort(elements[:, 0], kind="stable")
+        bounds = np.flatnonzero(np.diff(elements[by_image, 0])) + 1
+        for rows in np.split(by_image, bounds) if len(elements) else []:
+            uv[rows] = self._normalised(model, int(elements[rows[0], 0]), elements[rows, 1])
+        return uv
+
+    def _triangulate_group(self, model: Model, tracks: np.ndarray, flat_rows: np.ndarray, uv: np.ndarray,
+                           R_of: np.ndarray, t_of: np.ndarray) -> int:
         """``_triangulate`` for tracks with the same number L of registered observations, ``flat_rows``
-        (T, L) of ``tracks.flat``; ``R_of``, ``t_of``: the registered poses by image index."""
+        (T, L) of ``tracks.flat``, ``uv`` (T, L, 2) their normalised coordinates; ``R_of``, ``t_of``: the
+        registered poses by image index."""
         n_t, L = flat_rows.shape
         obs = self.tracks.flat[flat_rows]  # (T, L, 2)
         images = obs[..., 0]
         Rs, ts = R_of[images], t_of[images]
-        uv = np.empty((n_t * L, 2))
-        by_image = np.argsort(images.ravel(), kind="stable")
-        sorted_images = images.ravel()[by_image]
-        bounds = np.flatnonzero(np.diff(sorted_images)) + 1
-        for rows in np.split(by_image, bounds):  # per image, its observations in the group
-            uv[rows] = self._normalised(model, int(images.flat[rows[0]]), obs[..., 1].flat[rows])
-        uv = uv.reshape(n_t, L, 2)
+        poses = R_of, t_of
         centres = -np.einsum("tlji,tlj->tli", Rs, ts)
         pairs = _observation_pairs(L)
         n_p = len(pairs)
@@ -220,7 +230,7 @@ class IncrementalMapper:
         Xh = _null_vectors(normal[:, pairs[:, 0]] + normal[:, pairs[:, 1]])
         X = Xh[..., :3] / np.where(np.abs(Xh[..., 3:]) < 1e-12, 1e-12, Xh[..., 3:])  # (T, P, 3)
         errors, depths = self._obs_errors(model, np.repeat(X, L, axis=1).reshape(-1, 3),
-                                          np.repeat(obs[:, None], n_p, axis=1).reshape(-1, 2))
+                                          np.repeat(obs[:, None], n_p, axis=1).reshape(-1, 2), poses)
         errors, depths = errors.reshape(n_t, n_p, L), depths.reshape(n_t, n_p, L)
         inlier = (errors < self.opt.max_reproj_error) & (depths > 0)
         angle = _ray_angles_deg(X.reshape(-1, 3), centres[:, pairs[:, 0]].reshape(-1, 3),
@@ -241,10 +251,10 @@ class IncrementalMapper:
             refine, Xr = refine[finite], Xr[finite, :3] / Xr[finite, 3:]
             if len(refine) == 0:  # every refined point at infinity
                 continue
-            err, dep = self._obs_errors(model, np.repeat(Xr, count, axis=0), obs[refine][use[refine]])
+            err, dep = self._obs_errors(model, np.repeat(Xr, count, axis=0), obs[refine][use[refine]], poses)
             agree = ((err < self.opt.max_reproj_error) & (dep > 0)).reshape(len(refine), count).all(1)
             X_best[refine[agree]] = Xr[agree]
-        errors, depths = self._obs_errors(model, np.repeat(X_best, L, axis=0), obs.reshape(-1, 2))
+        errors, depths = self._obs_errors(model, np.repeat(X_best, L, axis=0), obs.reshape(-1, 2), poses)
         good = ((errors < self.opt.max_reproj_error) & (depths > 0)).reshape(n_t, L)
         keep = valid.any(1) & (good.sum(1) >= 2) & (_max_angles_deg(X_best, centres, good) >= self.opt.min_tri_angle_deg)
         slots = flat_rows - self.tracks.start[tracks][:, None]
@@ -257,13 +267,17 @@ class IncrementalMapper:
         self._visibility(model).add(tracks[keep])
         return int(keep.sum())
 
-    def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray):
+    def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray, poses=None):
         """Reprojection errors (pixels) and depths of point(s) X — one (3,) or one per element — in
-        the images of ``elements`` (rows of image index, keypoint index)."""
+        the images of ``elements`` (rows of image index, keypoint index); ``poses``: the model's R and t
+        by image index, (n_images, 3, 3) and (n_images, 3), where the caller has them."""
         imgs = elements[:, 0]
-        images, at = np.unique(imgs, return_inverse=True)
-        R = np.stack([model.R[i] for i in images])[at]
-        t = np.stack([model.t[i] for i in images])[at]
+        if poses is not None:
+            R, t = poses[0][imgs], poses[1][imgs]
+        else:
+            images, at = np.unique(imgs, return_inverse=True)
+            R = np.stack([model.R[i] for i in images])[at]
+            t = np.stack([model.t[i] for i in images])[at]
         Xc = np.einsum("nij,nj->ni", R, np.broadcast_to(X, (len(imgs), 3))) + t
         pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
         return np.linalg.norm(pix - self.data.pixels(elements), axis=1), Xc[:, 2]
@@ -363,7 +377,7 @@ class IncrementalMapper:
         focal = model.unified[self.data.image_camera[image], :2].mean()
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(
             X, uv, np.eye(3), None, iterationsCount=2000, reprojectionError=self.opt.abs_pose_max_error / focal,
-            confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
+            confidence=0.9999, flags=cv2.SOLVEPNP_AP3P)
         n_inl = 0 if inliers is None else len(inliers)
         if not ok or n_inl < self.opt.abs_pose_min_inliers or n_inl < self.opt.abs_pose_min_inlier_ratio * len(kps):
             reason = f"pose from {len(kps)} 2D-3D matches has only {n_inl} inliers"
@@ -514,16 +528,15 @@ class IncrementalMapper:
         rows, owner = self.tracks.active_rows(point_ids, model.active)
         el = self.tracks.flat[rows]
         X = np.stack([model.points[p] for p in point_ids])[owner]
-        errors, depths = self._obs_errors(model, X, el)
+        R_of, t_of = self._pose_table(model)
+        errors, depths = self._obs_errors(model, X, el, (R_of, t_of))
         bad = (errors >= self.opt.max_reproj_error) | (depths <= 0)
         ids = np.asarray(point_ids, np.int64)
         for n in np.nonzero(bad)[0]:
             track = int(ids[owner[n]])
             model.active[track][rows[n] - self.tracks.start[track]] = False
         # unit rays from the camera centres of the kept observations, for the largest angle per point
-        centre = np.zeros((self.n_images, 3))
-        for i in model.R:
-            centre[i] = -(model.R[i].T @ model.t[i])
+        centre = -np.einsum("nji,nj->ni", R_of, t_of)
         kept, kept_owner = ~bad, owner[~bad]
         rays = X[kept] - centre[el[kept, 0]]
         rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
