@@ -4,8 +4,9 @@ Unknowns: image poses ``cam_from_world`` (R, t; updated as R ← exp([δθ]) R, 
 3D points, and per camera the free intrinsics (``param_maps``: focal, distortion, principal point).
 Residuals are reprojection errors in pixels under a Cauchy loss of scale ``loss_scale`` (iteratively
 reweighted). Each iteration eliminates the points (3×3 blocks) and solves the reduced camera system
-with a dense Cholesky factorisation (conjugate gradients, Jacobi preconditioned, above
-``dense_limit`` unknowns).
+by Cholesky factorisation: dense, or — where the images that share points can be ordered along a
+band (reverse Cuthill–McKee) narrow enough to pay — banded for the poses, with the intrinsics
+eliminated after them; conjugate gradients, Jacobi preconditioned, above ``dense_limit`` unknowns.
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import get_num_threads, set_num_threads
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import cho_factor, cho_solve, cho_solve_banded, cholesky_banded
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from recon.geometry import rotations_from_vectors
 from recon.sfm.ba_kernels import (
@@ -105,15 +108,65 @@ class _Layout:
     image_obs: np.ndarray  # observations sorted by image
     image_starts: np.ndarray  # (n_images + 1,) where each image's observations start in image_obs
     row_bounds: np.ndarray  # the reduced system's rows per thread (``recon.sfm.ba_kernels.row_bounds``)
+    band: int  # the pose block's upper bandwidth in unknowns where it is factorised banded, else -1
+
+
+BANDED_MIN_POSES = 100  # variable images from which a banded factorisation is considered
+BANDED_MAX_FRACTION = 0.6  # ... and chosen where the band is at most this share of the pose unknowns
+
+
+def _pose_order(p: BAProblem, var_pt: np.ndarray) -> tuple[np.ndarray, int]:
+    """The variable images in the order of their pose columns, and the pose block's upper bandwidth
+    in unknowns, -1 where it is not worth a banded factorisation (then in index order): reverse
+    Cuthill–McKee on the graph of images that share a variable point."""
+    images = np.flatnonzero(p.variable_images)
+    if len(images) < BANDED_MIN_POSES:
+        return images, -1
+    index = np.full(len(p.R), -1)
+    index[images] = np.arange(len(images))
+    vi = index[p.obs_image]
+    keep = (vi >= 0) & var_pt[p.obs_point]
+    incidence = csr_matrix((np.ones(int(keep.sum())), (vi[keep], p.obs_point[keep])),
+                           shape=(len(images), len(p.points)))
+    shared = (incidence @ incidence.T).tocsr()
+    order = reverse_cuthill_mckee(shared, symmetric_mode=True)
+    rank = np.empty(len(images), np.int64)
+    rank[order] = np.arange(len(images))
+    a, b = shared.nonzero()
+    band = 6 * int(np.abs(rank[a] - rank[b]).max(initial=0)) + 5
+    if band + 1 > BANDED_MAX_FRACTION * 6 * len(images):
+        return images, -1
+    return images[order], band
+
+
+def _solve_banded(S: np.ndarray, rhs: np.ndarray, n_pose: int, band: int) -> np.ndarray:
+    """Solve S x = rhs (S symmetric positive definite, both triangles filled) whose pose block (the
+    first ``n_pose`` unknowns) has upper bandwidth ``band``: the band's Cholesky factor, then the
+    intrinsics (the remaining unknowns) from their Schur complement. Raises LinAlgError where S is
+    not positive definite."""
+    packed = np.zeros((band + 1, n_pose))
+    poses = S[:n_pose, :n_pose]
+    for k in range(band + 1):  # LAPACK's upper band storage: packed[band + i - j, j] = S[i, j]
+        packed[band - k, k:] = np.diagonal(poses, k)
+    factor = cholesky_banded(packed, overwrite_ab=True, lower=False, check_finite=False)
+    coupling = S[:n_pose, n_pose:]
+    y = cho_solve_banded((factor, False), np.c_[coupling, rhs[:n_pose]], check_finite=False)
+    if len(S) == n_pose:
+        return y[:, 0]
+    schur = S[n_pose:, n_pose:] - coupling.T @ y[:, :-1]
+    intrinsics = cho_solve(cho_factor(schur, check_finite=False), rhs[n_pose:] - coupling.T @ y[:, -1],
+                           check_finite=False)
+    return np.r_[y[:, -1] - y[:, :-1] @ intrinsics, intrinsics]
 
 
 def _layout(p: BAProblem) -> _Layout:
     n_img, n_pt, n_cam = len(p.R), len(p.points), len(p.unified)
-    var_pt = np.ones(n_pt, bool) if p.variable_points is None else p.variable_points
     # camera-side variable layout: 6 per variable image, k per camera with free intrinsics
+    var_pt = np.ones(n_pt, bool) if p.variable_points is None else p.variable_points
+    pose_order, band = _pose_order(p, var_pt)
     pose_col = -np.ones(n_img, np.int64)
-    pose_col[p.variable_images] = 6 * np.arange(p.variable_images.sum())
-    n_c = 6 * int(p.variable_images.sum())
+    pose_col[pose_order] = 6 * np.arange(len(pose_order))
+    n_c = 6 * len(pose_order)
     intr_col = -np.ones(n_cam, np.int64)
     intr_k = np.array([m.shape[1] for m in p.param_maps])
     for c in range(n_cam):
@@ -142,7 +195,7 @@ def _layout(p: BAProblem) -> _Layout:
     bounds = row_bounds(obs_cols, point_obs, point_starts, n_pose, n_c, get_num_threads())
     return _Layout(pose_col, intr_col, intr_k, pt_col, n_c, n_p, maps, oi, op,
                    np.ascontiguousarray(p.obs_xy, np.float64), np.ascontiguousarray(p.image_camera, np.int64),
-                   obs_cols, obs_pt, point_obs, point_starts, image_obs, image_starts, bounds)
+                   obs_cols, obs_pt, point_obs, point_starts, image_obs, image_starts, bounds, band)
 
 
 @dataclass
@@ -265,7 +318,9 @@ def _solve(p: BAProblem, options: BAOptions | None) -> BAReport:
         while True:
             _reduced_system(lay, buf, lam)
             try:
-                if n_c <= options.dense_limit:  # S is refilled at every step: factorise it in place
+                if n_c <= options.dense_limit and lay.band >= 0:
+                    dc = _solve_banded(buf.S, buf.rhs, 6 * len(layout.images), lay.band)
+                elif n_c <= options.dense_limit:  # S is refilled at every step: factorise it in place
                     factor = cho_factor(buf.S, overwrite_a=True, check_finite=False) if n_c else None
                     dc = cho_solve(factor, buf.rhs) if n_c else np.zeros(0)
                 else:

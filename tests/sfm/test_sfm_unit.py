@@ -149,6 +149,60 @@ def test_reduced_system_is_the_schur_complement_of_the_normal_equations(cameras)
     np.testing.assert_allclose(rhs, -(g[:n_c] - B @ Cinv @ g[n_c:]), rtol=1e-9, atol=1e-9 * np.abs(g).max())
 
 
+def strip_scene(n_img=120, n_pt=3000, seed=0):
+    """Cameras 0.5 m apart along a line, looking down at points 5 m below: only neighbours (up to
+    about 8 images apart) share points, so the reduced camera system is banded."""
+    rng = np.random.default_rng(seed)
+    X = np.c_[rng.uniform(-2, 0.5 * n_img + 2, n_pt), rng.uniform(-2, 2, n_pt), rng.uniform(4.5, 5.5, n_pt)]
+    R = np.repeat(np.eye(3)[None], n_img, 0)
+    t = -np.c_[0.5 * np.arange(n_img), np.zeros(n_img), np.zeros(n_img)]
+    return X, R, t, to_unified(2, np.array([500.0, 320, 240, 0.0]))  # no distortion: far points cannot fold in
+
+
+def test_banded_reduced_system_gives_the_dense_solution(monkeypatch):
+    """A strip of 120 images: the pose block is factorised banded after a reverse Cuthill–McKee order
+    (the images given shuffled), the intrinsics eliminated after it, and the BA ends where the dense
+    factorisation ends."""
+    import recon.sfm.ba as ba
+
+    X, R, t, unified = strip_scene()
+    shuffle = np.random.default_rng(3).permutation(len(R))
+    R, t = R[shuffle], t[shuffle]
+    oi, op, xy = observe(X, R, t, unified, keep=0.9)
+    rng = np.random.default_rng(4)
+    var = np.ones(len(R), bool)
+    var[0] = False
+
+    def problem():
+        tp = t + np.where(var[:, None], rng.normal(0, 0.01, t.shape), 0)
+        return BAProblem(R.copy(), tp, X + rng.normal(0, 0.02, X.shape), unified[None] * [1.02, 1.02, 1, 1, 1, 1, 1, 1],
+                         [param_map(2, {"f", "k"})], oi, op, xy, np.zeros(len(R), int), var)
+
+    lay = _layout(problem())
+    assert 0 <= lay.band < 0.2 * 6 * var.sum()
+    # the system itself: banded against numpy's dense solve
+    p = problem()
+    lay = _layout(p)
+    buf = _Buffers.of(lay)
+    _linear_system(p, lay, 1.0, buf)
+    _reduced_system(lay, buf, 1e-4)
+    expected = np.linalg.solve(buf.S, buf.rhs)
+    np.testing.assert_allclose(ba._solve_banded(buf.S.copy(), buf.rhs, 6 * int(var.sum()), lay.band), expected,
+                               rtol=1e-8, atol=1e-10 * np.abs(expected).max())
+    results = []
+    for fraction in (ba.BANDED_MAX_FRACTION, 0.0):  # banded, then dense
+        monkeypatch.setattr(ba, "BANDED_MAX_FRACTION", fraction)
+        rng = np.random.default_rng(4)
+        p = problem()
+        assert (_layout(p).band >= 0) == (fraction > 0)
+        report = solve(p, BAOptions(max_iterations=8))
+        results.append((report, p))
+    (banded, a), (dense, b) = results
+    assert banded.iterations == dense.iterations and banded.final_cost == pytest.approx(dense.final_cost, rel=1e-9)
+    np.testing.assert_allclose(a.points, b.points, atol=1e-7)
+    np.testing.assert_allclose(a.unified, b.unified, rtol=1e-9, atol=1e-9)
+
+
 @pytest.mark.parametrize("cameras", [1, 2])
 def test_bundle_adjustment_does_not_depend_on_the_threads(cameras, monkeypatch):
     """The reduced system is the same bit for bit whatever rows each thread fills, and a whole solve
