@@ -4,9 +4,9 @@ Unknowns: image poses ``cam_from_world`` (R, t; updated as R ← exp([δθ]) R, 
 3D points, and per camera the free intrinsics (``param_maps``: focal, distortion, principal point).
 Residuals are reprojection errors in pixels under a Cauchy loss of scale ``loss_scale`` (iteratively
 reweighted). Each iteration eliminates the points (3×3 blocks) and solves the reduced camera system
-by Cholesky factorisation: dense, or — where the images that share points can be ordered along a
-band (reverse Cuthill–McKee) narrow enough to pay — banded for the poses, with the intrinsics
-eliminated after them; conjugate gradients, Jacobi preconditioned, above ``dense_limit`` unknowns.
+by Cholesky factorisation: banded for the poses, with the intrinsics eliminated after them, where the
+images that share points can be ordered along a band (reverse Cuthill–McKee) narrow enough to pay;
+else dense, or above ``dense_limit`` unknowns by conjugate gradients, Jacobi preconditioned.
 """
 
 from __future__ import annotations
@@ -161,8 +161,8 @@ def _solve_banded(S: np.ndarray, rhs: np.ndarray, n_pose: int, band: int) -> np.
 
 def _layout(p: BAProblem) -> _Layout:
     n_img, n_pt, n_cam = len(p.R), len(p.points), len(p.unified)
-    # camera-side variable layout: 6 per variable image, k per camera with free intrinsics
     var_pt = np.ones(n_pt, bool) if p.variable_points is None else p.variable_points
+    # camera-side variable layout: 6 per variable image (in ``_pose_order``), k per camera with free intrinsics
     pose_order, band = _pose_order(p, var_pt)
     pose_col = -np.ones(n_img, np.int64)
     pose_col[pose_order] = 6 * np.arange(len(pose_order))
@@ -318,7 +318,7 @@ def _solve(p: BAProblem, options: BAOptions | None) -> BAReport:
         while True:
             _reduced_system(lay, buf, lam)
             try:
-                if n_c <= options.dense_limit and lay.band >= 0:
+                if lay.band >= 0:
                     dc = _solve_banded(buf.S, buf.rhs, 6 * len(layout.images), lay.band)
                 elif n_c <= options.dense_limit:  # S is refilled at every step: factorise it in place
                     factor = cho_factor(buf.S, overwrite_a=True, check_finite=False) if n_c else None
