@@ -1,9 +1,9 @@
 """Compiled loops of the bundle adjuster (Numba): linearisation, normal equations, Schur complement.
 
-The loops run on Numba's threads (all cores unless ``NUMBA_NUM_THREADS`` says otherwise), and their
-results do not depend on how many there are: each thread fills its own observations, images, points
-or range of rows of the reduced camera system, every entry is summed in the same order whatever the
-partition, and the cost is a sum of fixed chunks' partial sums. Layouts (see ``recon.sfm.ba.solve``): an observation's
+The reduced camera system, the costliest loop, runs on Numba's threads (all cores unless
+``NUMBA_NUM_THREADS`` says otherwise), and its result does not depend on how many there are: each
+thread fills its own range of rows and every entry is summed in the same order whatever the
+partition. The other loops run on one thread. Layouts (see ``recon.sfm.ba.solve``): an observation's
 camera-side columns ``obs_cols[n]`` (6 pose columns, then its camera's free intrinsics) index the
 reduced camera system, with ``n_c`` a discarded slot for fixed ones; ``obs_pt[n]`` is its variable
 point or -1. Projection is ``recon.camera.projection``'s unified model; residuals are pixels,
@@ -29,41 +29,31 @@ def _project_one(X0, X1, X2, P):
     return P[0] * du + P[2], P[1] * dv + P[3]
 
 
-COST_CHUNK = 4096  # observations per partial sum of the cost: the sum's order does not depend on the threads
-
-
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(cache=True, error_model="numpy")
 def cauchy_cost(R, t, points, unified, obs_image, obs_point, obs_xy, image_camera, s2):
-    """Σ s² log(1 + ‖r‖²/s²) over all observations: partial sums of ``COST_CHUNK`` observations
-    each, then those in order."""
-    n_obs = len(obs_image)
-    partial = np.zeros((n_obs + COST_CHUNK - 1) // COST_CHUNK)
-    for chunk in prange(len(partial)):
-        total = 0.0
-        for n in range(chunk * COST_CHUNK, min(n_obs, (chunk + 1) * COST_CHUNK)):
-            i, p = obs_image[n], obs_point[n]
-            X = points[p]
-            X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
-            X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
-            X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
-            x, y = _project_one(X0, X1, X2, unified[image_camera[i]])
-            ex, ey = x - obs_xy[n, 0], y - obs_xy[n, 1]
-            total += s2 * np.log1p((ex * ex + ey * ey) / s2)
-        partial[chunk] = total
+    """Σ s² log(1 + ‖r‖²/s²) over all observations."""
     total = 0.0
-    for chunk in range(len(partial)):
-        total += partial[chunk]
+    for n in range(len(obs_image)):
+        i, p = obs_image[n], obs_point[n]
+        X = points[p]
+        X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
+        X1 = R[i, 1, 0] * X[0] + R[i, 1, 1] * X[1] + R[i, 1, 2] * X[2] + t[i, 1]
+        X2 = R[i, 2, 0] * X[0] + R[i, 2, 1] * X[1] + R[i, 2, 2] * X[2] + t[i, 2]
+        x, y = _project_one(X0, X1, X2, unified[image_camera[i]])
+        ex, ey = x - obs_xy[n, 0], y - obs_xy[n, 1]
+        total += s2 * np.log1p((ex * ex + ey * ey) / s2)
     return total
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@njit(cache=True, error_model="numpy")
 def linearize(R, t, points, unified, maps, obs_image, obs_point, obs_xy, image_camera, pose_variable, s2,
               r, Jc, Jp):
     """Weighted residuals ``r`` (N, 2), camera-side Jacobians ``Jc`` (N, 2, 6 + k) — rotation δθ,
     translation, then the free intrinsics through ``maps`` (n_cameras, 8, k) — and point Jacobians
-    ``Jp`` (N, 2, 3), written in place."""
+    ``Jp`` (N, 2, 3), written in place; returns the Cauchy cost."""
     k = maps.shape[2]
-    for n in prange(len(obs_image)):
+    total = 0.0
+    for n in range(len(obs_image)):
         i, c = obs_image[n], image_camera[obs_image[n]]
         X = points[obs_point[n]]
         X0 = R[i, 0, 0] * X[0] + R[i, 0, 1] * X[1] + R[i, 0, 2] * X[2] + t[i, 0]
@@ -80,6 +70,7 @@ def linearize(R, t, points, unified, maps, obs_image, obs_point, obs_xy, image_c
         dv = v * radial + p1 * (r2 + 2.0 * vv) + 2.0 * p2 * uv
         ex, ey = fx * du + P[2] - obs_xy[n, 0], fy * dv + P[3] - obs_xy[n, 1]
         e2 = ex * ex + ey * ey
+        total += s2 * np.log1p(e2 / s2)
         w = np.sqrt(1.0 / (1.0 + e2 / s2))
         r[n, 0], r[n, 1] = w * ex, w * ey
         drad = k1 + 2.0 * k2 * r2
@@ -111,9 +102,10 @@ def linearize(R, t, points, unified, maps, obs_image, obs_point, obs_xy, image_c
                                      + fx * 2.0 * uv * m[6] + fx * (r2 + 2.0 * uu) * m[7])
             Jc[n, 1, 6 + col] = w * (dv * m[1] + m[3] + fy * v * r2 * (m[4] + r2 * m[5])
                                      + fy * (r2 + 2.0 * vv) * m[6] + fy * 2.0 * uv * m[7])
+    return total
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def normal_equations(Jc, Jp, r, obs_cols, obs_pt, image_obs, image_starts, point_obs, point_starts,
                      U, g_c, V, g_p, Wt):
     """Into U (n_c+1)², g_c (n_c+1,), V (n_p, 3, 3), g_p (n_p, 3) and Wᵀ = Jpᵀ Jc per observation
@@ -125,7 +117,7 @@ def normal_equations(Jc, Jp, r, obs_cols, obs_pt, image_obs, image_starts, point
     n_img = len(image_starts) - 1
     U_img = np.zeros((n_img, d, d))
     g_img = np.zeros((n_img, d))
-    for i in prange(n_img):
+    for i in range(n_img):
         for x in range(image_starts[i], image_starts[i + 1]):
             n = image_obs[x]
             for a in range(d):
@@ -148,7 +140,7 @@ def normal_equations(Jc, Jp, r, obs_cols, obs_pt, image_obs, image_starts, point
             g_c[cols[a]] += g_img[i, a]
             for b in range(d):
                 U[cols[a], cols[b]] += U_img[i, a, b]
-    for p in prange(len(V)):
+    for p in range(len(V)):
         V[p] = 0.0
         g_p[p] = 0.0
         for x in range(point_starts[p], point_starts[p + 1]):

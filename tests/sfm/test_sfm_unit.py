@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -12,7 +10,6 @@ from recon.camera.projection import param_map, project, to_unified
 from recon.config import SfmOptions
 from recon.eval.poses import evaluate_poses, pose_auc, umeyama
 from recon.io.database import TwoViewGeometry
-from recon.sfm import ba_kernels
 from recon.sfm.ba import (
     BAOptions,
     BAProblem,
@@ -22,7 +19,6 @@ from recon.sfm.ba import (
     _reduced_system,
     intrinsics_correlation,
     solve,
-    total_cost,
 )
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput
 from recon.sfm.structureless import Correspondences, register_structureless
@@ -241,19 +237,6 @@ def test_bundle_adjustment_does_not_depend_on_the_threads(cameras, monkeypatch):
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     for a, b in zip(results[0], results[1]):
         assert np.array_equal(a, b)
-    # the cost over several of its chunks: the same on one thread as on all, and the sum it should be
-    many = problem()
-    many.obs_image, many.obs_point, many.obs_xy = np.tile(oi, 12), np.tile(op, 12), np.tile(xy, (12, 1)) + 0.3
-    assert len(many.obs_image) > 3 * ba_kernels.COST_CHUNK
-    costs = []
-    for threads in (1, numba.config.NUMBA_NUM_THREADS):
-        numba.set_num_threads(threads)
-        costs.append(total_cost(many, BAOptions(loss_scale=2.0)))
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    assert costs[0] == costs[1]
-    uv = np.einsum("nij,nj->ni", R[many.obs_image], many.points[many.obs_point]) + t[many.obs_image]
-    e2 = ((project(uv, unified) - many.obs_xy) ** 2).sum(1)
-    assert costs[0] == pytest.approx(math.fsum(4.0 * np.log1p(e2 / 4.0)), rel=1e-12)
 
 
 def test_principal_point_held_where_the_focal_length_explains_it():
