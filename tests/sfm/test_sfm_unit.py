@@ -147,7 +147,7 @@ def test_reduced_system_is_the_schur_complement_of_the_normal_equations(cameras)
 
 def strip_scene(n_img=120, n_pt=3000, seed=0):
     """Cameras 0.5 m apart along a line, looking down at points 5 m below: only neighbours (up to
-    about 8 images apart) share points, so the reduced camera system is banded."""
+    about 14 images apart) share points, so the reduced camera system is banded."""
     rng = np.random.default_rng(seed)
     X = np.c_[rng.uniform(-2, 0.5 * n_img + 2, n_pt), rng.uniform(-2, 2, n_pt), rng.uniform(4.5, 5.5, n_pt)]
     R = np.repeat(np.eye(3)[None], n_img, 0)
