@@ -269,15 +269,11 @@ class IncrementalMapper:
 
     def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray, poses=None):
         """Reprojection errors (pixels) and depths of point(s) X — one (3,) or one per element — in
-        the images of ``elements`` (rows of image index, keypoint index); ``poses``: the model's R and t
-        by image index, (n_images, 3, 3) and (n_images, 3), where the caller has them."""
+        the images of ``elements`` (rows of image index, keypoint index); ``poses``: ``_pose_table(model)``
+        where the caller has it."""
         imgs = elements[:, 0]
-        if poses is not None:
-            R, t = poses[0][imgs], poses[1][imgs]
-        else:
-            images, at = np.unique(imgs, return_inverse=True)
-            R = np.stack([model.R[i] for i in images])[at]
-            t = np.stack([model.t[i] for i in images])[at]
+        R_of, t_of = poses if poses is not None else self._pose_table(model)
+        R, t = R_of[imgs], t_of[imgs]
         Xc = np.einsum("nij,nj->ni", R, np.broadcast_to(X, (len(imgs), 3))) + t
         pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
         return np.linalg.norm(pix - self.data.pixels(elements), axis=1), Xc[:, 2]
