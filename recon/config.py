@@ -140,8 +140,11 @@ class SfmOptions:
     local_ba_images: int = option(6, "images in a local bundle adjustment", min=1)
     global_ba_growth: float = option(1.2, "global BA when the model grew by this factor", above=1)
     # Cauchy scale: 1 px let inexact matches bias temple rotations by 0.2°
-    ba_loss_scale: float = option(0.3, "Cauchy loss scale of the final bundle adjustment (px)", above=0)
-    growth_ba_loss_scale: float = option(1.0, "... and of the BAs while the model grows (px)", above=0)
+    ba_loss_scale: float = option(0.3, "Cauchy loss scale of the final bundle adjustment, at least (px)", above=0)
+    ba_loss_scale_sigmas: float = option(
+        2.4, "... or this many times the residuals' robust σ, if larger (2.4: Cauchy's 95 % efficiency "
+        "under Gaussian noise; 0: off)", min=0)
+    growth_ba_loss_scale: float = option(3.0, "... and of the BAs while the model grows (px)", above=0)
     ba_max_iterations: int = option(50, "iterations of a global bundle adjustment", min=1)
     ba_function_tolerance: float = option(1e-4, "global BAs while the model grows stop at this relative decrease",
                                           above=0)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cache, cached_property
 
 import cv2
 import numpy as np
@@ -169,14 +169,16 @@ class IncrementalMapper:
         """Per track: whether the model has its point (read only)."""
         return self._visibility(model).has
 
-    def _triangulate(self, model: Model, tracks) -> int:
+    def _triangulate(self, model: Model, tracks, anchor: int | None = None) -> int:
         """Robust triangulation of the tracks' registered observations; returns how many got a point.
 
         Every pair of a track's observations (up to ``MAX_TRIANGULATION_PAIRS``) proposes a point;
         the one that the most observations agree with (reprojection error, positive depth), from a
         pair seeing it under at least the minimum angle, is refined by multi-view DLT on its inliers.
         Observations that disagree (a wrong match joined into the track) stay inactive. Tracks are
-        processed together, grouped by their number of registered observations.
+        processed together, grouped by their number of registered observations. With ``anchor`` (an
+        image that every track has an observation in: the one just registered), only the pairs with
+        that observation propose points: the others were tried when the track had one image less.
         """
         tracks = np.asarray(tracks, np.int64)
         registered = np.zeros(self.n_images, bool)
@@ -186,13 +188,19 @@ class IncrementalMapper:
         rows, owner = rows[reg], owner[reg]
         counts = np.bincount(owner, minlength=len(tracks))
         first = np.cumsum(counts) - counts
+        if anchor is not None:  # each track's (first) observation in the anchor image first
+            at = np.flatnonzero(self.tracks.flat[rows, 0] == anchor)
+            tracks_of, where = np.unique(owner[at], return_index=True)
+            at = at[where]
+            rows[first[tracks_of]], rows[at] = rows[at], rows[first[tracks_of]]
         R_of, t_of = self._pose_table(model)
         uv = self._normalised_elements(model, self.tracks.flat[rows])
         made = 0
         for L in np.unique(counts[counts >= 2]):
             mine = np.nonzero(counts == L)[0]
             at = first[mine][:, None] + np.arange(L)  # (T, L) positions in rows
-            made += self._triangulate_group(model, tracks[mine], rows[at], uv[at], R_of, t_of)
+            pairs = _observation_pairs(L) if anchor is None else _pairs_with_first(L)
+            made += self._triangulate_group(model, tracks[mine], rows[at], uv[at], pairs, R_of, t_of)
         return made
 
     def _pose_table(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
@@ -213,17 +221,17 @@ class IncrementalMapper:
         return uv
 
     def _triangulate_group(self, model: Model, tracks: np.ndarray, flat_rows: np.ndarray, uv: np.ndarray,
-                           R_of: np.ndarray, t_of: np.ndarray) -> int:
+                           pairs: np.ndarray, R_of: np.ndarray, t_of: np.ndarray) -> int:
         """``_triangulate`` for tracks with the same number L of registered observations, ``flat_rows``
-        (T, L) of ``tracks.flat``, ``uv`` (T, L, 2) their normalised coordinates; ``R_of``, ``t_of``: the
-        registered poses by image index."""
+        (T, L) of ``tracks.flat``, ``uv`` (T, L, 2) their normalised coordinates, ``pairs`` (P, 2) the
+        observations (columns) whose points are the hypotheses; ``R_of``, ``t_of``: the registered
+        poses by image index."""
         n_t, L = flat_rows.shape
         obs = self.tracks.flat[flat_rows]  # (T, L, 2)
         images = obs[..., 0]
         Rs, ts = R_of[images], t_of[images]
         poses = R_of, t_of
         centres = -np.einsum("tlji,tlj->tli", Rs, ts)
-        pairs = _observation_pairs(L)
         n_p = len(pairs)
         rows = _dlt_rows(Rs, ts, uv)  # (T, L, 2, 4)
         normal = np.einsum("tlki,tlkj->tlij", rows, rows)  # (T, L, 4, 4): each observation's AᵀA
@@ -436,7 +444,7 @@ class IncrementalMapper:
     def _triangulate_image(self, model: Model, image: int) -> int:
         tr = self.tracks.of_keypoint[image]
         tracks = np.unique(tr[tr >= 0])
-        return self._triangulate(model, tracks[~self._triangulated(model)[tracks]])
+        return self._triangulate(model, tracks[~self._triangulated(model)[tracks]], anchor=image)
 
     def _retriangulate(self, model: Model, growing: bool = False) -> int:
         """Triangulate the tracks without a point. While the model grows (``growing``: after each global
@@ -491,10 +499,10 @@ class IncrementalMapper:
 
     def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
                        fixed: set[int], final: bool = False, last: bool | None = None,
-                       maps: list[np.ndarray] | None = None) -> None:
+                       maps: list[np.ndarray] | None = None, loss_scale: float | None = None) -> None:
         """One BA of the model's images (``variable``: only those, a local BA); ``final`` frees the
         principal point (``maps``: as given instead); ``last`` (default: ``final``) uses the final
-        tolerance."""
+        tolerance and ``loss_scale`` (default: ``ba_loss_scale``)."""
         maps = maps or (self.final_maps if final else self.param_maps if refine_intrinsics else self.fixed_maps)
         built = self._problem(model, variable, fixed, maps)
         if built is None:
@@ -505,7 +513,7 @@ class IncrementalMapper:
         else:
             last = final if last is None else last
             tolerance = self.opt.final_ba_function_tolerance if last else self.opt.ba_function_tolerance
-            scale = self.opt.ba_loss_scale if last else self.opt.growth_ba_loss_scale
+            scale = (loss_scale or self.opt.ba_loss_scale) if last else self.opt.growth_ba_loss_scale
             ba = BAOptions(scale, self.opt.ba_max_iterations, tolerance)
         report = solve(problem, ba)
         model.ba_seconds += report.seconds
@@ -656,10 +664,12 @@ class IncrementalMapper:
         stays within ``max_principal_point_shift`` of the image size — else the BA is redone with it
         fixed. (The temple's true principal point is 3 % off centre and found; a drift far beyond what
         real cameras have means it was not observable.)"""
-        maps = self._final_maps(model, fixed)
+        scale = self._final_loss_scale(model)
+        maps = self._final_maps(model, fixed, scale)
         before = (model.unified.copy(), dict(model.R), dict(model.t), dict(model.points),
                   {p: a.copy() for p, a in model.active.items()})
-        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, final=True, maps=maps)
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, final=True, maps=maps,
+                            loss_scale=scale)
         size = 2 * before[0][:, 2:4].max(axis=1)  # the image size, about twice the initial principal point
         shift = np.linalg.norm(model.unified[:, 2:4] - before[0][:, 2:4], axis=1)
         if np.all(shift <= self.opt.max_principal_point_shift * size):
@@ -667,9 +677,28 @@ class IncrementalMapper:
         self.log.info(f"[sfm] principal point moved {shift.max():.1f} px: kept fixed in the final BA")
         model.unified, model.R, model.t, model.points, model.active = before
         model.visibility = None
-        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, last=True)
+        self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, last=True, loss_scale=scale)
 
-    def _final_maps(self, model: Model, fixed: set[int]) -> list[np.ndarray]:
+    def _final_loss_scale(self, model: Model) -> float:
+        """The final BA's Cauchy scale (px): ``ba_loss_scale``, or ``ba_loss_scale_sigmas`` times the
+        robust σ of the model's reprojection errors (their median over that of a 2-D Gaussian's error
+        norm, 1.1774 σ) where that is larger. Below the noise, the loss weighs good observations down
+        as if they were outliers: the poses come out less accurate, and as most residuals lie where
+        the loss is concave, the BA converges slowly."""
+        point_ids = list(model.points)
+        if not point_ids or not self.opt.ba_loss_scale_sigmas:
+            return self.opt.ba_loss_scale
+        rows, owner = self.tracks.active_rows(point_ids, model.active)
+        X = np.stack([model.points[p] for p in point_ids])[owner]
+        errors, _ = self._obs_errors(model, X, self.tracks.flat[rows], self._pose_table(model))
+        sigma = float(np.median(errors)) / GAUSSIAN_MEDIAN_ERROR
+        scale = max(self.opt.ba_loss_scale, self.opt.ba_loss_scale_sigmas * sigma)
+        if scale > self.opt.ba_loss_scale:
+            self.log.info(f"[sfm] final BA loss scale {scale:.2f} px ({self.opt.ba_loss_scale_sigmas:g} × the "
+                          f"reprojection errors' σ of {sigma:.2f} px)")
+        return scale
+
+    def _final_maps(self, model: Model, fixed: set[int], loss_scale: float) -> list[np.ndarray]:
         """The final BA's free intrinsics: ``final_maps``, but a principal-point coordinate whose
         multiple correlation with the camera's other intrinsics exceeds ``max_principal_point_correlation``
         (``recon.sfm.ba.intrinsics_correlation``) stays fixed. Looking down at a survey from one tilt,
@@ -682,7 +711,7 @@ class IncrementalMapper:
         built = self._problem(model, None, fixed, self.final_maps)
         if built is None:
             return self.final_maps
-        correlation = intrinsics_correlation(built[0], BAOptions(self.opt.ba_loss_scale), cameras)
+        correlation = intrinsics_correlation(built[0], BAOptions(loss_scale), cameras)
         maps, held = list(self.final_maps), []
         for c in cameras:
             model_id = self.data.camera_models[c]
@@ -714,14 +743,25 @@ class IncrementalMapper:
 
 
 MAX_TRIANGULATION_PAIRS = 64
+GAUSSIAN_MEDIAN_ERROR = float(np.sqrt(2 * np.log(2)))  # median norm of a 2-D N(0, I) error
 
 
+@cache
 def _observation_pairs(n: int) -> np.ndarray:
     """Index pairs (a < b) of n observations; a fixed subset when there are too many."""
     a, b = np.triu_indices(n, 1)
     pairs = np.stack([a, b], axis=1)
     if len(pairs) > MAX_TRIANGULATION_PAIRS:
         pairs = pairs[np.random.default_rng(n).choice(len(pairs), MAX_TRIANGULATION_PAIRS, replace=False)]
+    pairs.flags.writeable = False
+    return pairs
+
+
+@cache
+def _pairs_with_first(n: int) -> np.ndarray:
+    """Index pairs (0, b) of n observations."""
+    pairs = np.stack([np.zeros(n - 1, np.int64), np.arange(1, n)], axis=1)
+    pairs.flags.writeable = False
     return pairs
 
 

@@ -263,9 +263,9 @@ def test_principal_point_held_where_the_focal_length_explains_it():
     assert np.all(correlation[1:3] < SfmOptions().max_principal_point_correlation)
 
 
-def _synthetic_input(seed=0):
+def _synthetic_input(seed=0, noise=0.3):
     X, R, t, unified = ring_scene(seed=seed)
-    oi, op, xy = observe(X, R, t, unified, noise=0.3, keep=0.9)
+    oi, op, xy = observe(X, R, t, unified, noise=noise, keep=0.9)
     keypoints, index = [], {}
     for i in range(len(R)):
         m = oi == i
@@ -293,6 +293,22 @@ def test_incremental_mapper_recovers_a_synthetic_scene():
     assert abs(model.unified[0, 0] - 800) / 800 < 0.01
 
 
+@pytest.mark.parametrize("noise", [0.05, 1.0])
+def test_final_loss_scale_follows_the_noise(noise):
+    """The final BA's Cauchy scale: ``ba_loss_scale`` (0.3 px) under little noise, else 2.4 σ of the
+    errors (their σ after BA is a little under the noise's: each point absorbs three of its track's
+    degrees of freedom)."""
+    data, R, t = _synthetic_input(noise=noise)
+    mapper = IncrementalMapper(data, SfmOptions())
+    model = mapper.run().models[0]
+    scale = mapper._final_loss_scale(model)
+    if noise < 0.1:
+        assert scale == SfmOptions().ba_loss_scale
+    else:
+        assert 0.8 * 2.4 * noise < scale < 1.05 * 2.4 * noise
+    assert IncrementalMapper(data, SfmOptions(ba_loss_scale_sigmas=0))._final_loss_scale(model) == 0.3
+
+
 def test_disconnected_images_give_two_models():
     data, R, t = _synthetic_input()
     # cut the graph between images 4 and 5
@@ -315,6 +331,13 @@ def test_triangulation_ignores_observations_joined_by_a_wrong_match():
     assert mapper._triangulate(model, [0]) == 1
     np.testing.assert_allclose(model.points[0], X[0], atol=1e-6)
     assert model.active[0].tolist() == [True] * 4 + [False] * 2
+    # with an anchor, only the pairs with its observation propose points: where that observation is
+    # one of the wrong ones, the point found (if any) agrees with it and not with the four others
+    for anchor in [2, 5]:
+        fresh = Model(unified[None].copy(), R={i: R[i] for i in range(6)}, t={i: t[i] for i in range(6)})
+        mapper._triangulate(fresh, [0], anchor=anchor)
+        assert fresh.active[0][anchor]
+        assert (np.linalg.norm(fresh.points[0] - X[0]) < 1e-6) == (anchor == 2)
 
 
 def test_a_growing_model_retries_a_failed_track_only_once_it_has_new_observations(monkeypatch):
