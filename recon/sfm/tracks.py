@@ -1,8 +1,12 @@
 """Tracks: connected components of verified matches over all images.
 
-A component that holds two keypoints of one image (a wrong match somewhere in it) is split rather
-than dropped: its matches are joined again, pairs with more inliers first, skipping each join that
-would put two keypoints of one image into one track (a compiled union-find, ``_consistent_roots``).
+A match whose two keypoints have no matched keypoint in common, while each lies on a triangle of
+other matches (three keypoints matched to each other), is dropped first: a wrong match joins two
+points' observations so, and their track would otherwise carry both (the triangulation keeps one
+point and leaves the other's observations unused). A track seen only through chains of consecutive
+pairs has no triangles and is left whole. A component that still holds two keypoints of one image is split rather than dropped: its matches are
+joined again, pairs with more inliers first, skipping each join that would put two keypoints of one
+image into one track (a compiled union-find, ``_consistent_roots``).
 """
 
 from __future__ import annotations
@@ -97,6 +101,46 @@ def _consistent_roots(n: int, edges: np.ndarray, node_image: np.ndarray, n_image
     return parent
 
 
+@njit(cache=True)
+def _share_a_neighbour(indptr: np.ndarray, indices: np.ndarray, u: int, v: int) -> bool:
+    a, a_end, b, b_end = indptr[u], indptr[u + 1], indptr[v], indptr[v + 1]
+    while a < a_end and b < b_end:
+        if indices[a] == indices[b]:
+            return True
+        if indices[a] < indices[b]:
+            a += 1
+        else:
+            b += 1
+    return False
+
+
+@njit(cache=True)
+def _lone_links(indptr: np.ndarray, indices: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Per match (rows[e], cols[e]) of a simple undirected graph (CSR, both directions, sorted): whether
+    its ends share no neighbour while each lies on a triangle of other matches."""
+    n = len(indptr) - 1
+    on_triangle = np.zeros(n, np.bool_)
+    for u in range(n):
+        for k in range(indptr[u], indptr[u + 1]):
+            if _share_a_neighbour(indptr, indices, u, indices[k]):
+                on_triangle[u] = True
+                break
+    out = np.zeros(len(rows), np.bool_)
+    for e in range(len(rows)):
+        u, v = rows[e], cols[e]
+        out[e] = on_triangle[u] and on_triangle[v] and not _share_a_neighbour(indptr, indices, u, v)
+    return out
+
+
+def _without_lone_links(n: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Which matches (keypoint ``rows`` to ``cols``, n keypoints) to keep: all but ``_lone_links``."""
+    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n)).tocsr()
+    graph = (graph + graph.T).tocsr()
+    graph.sum_duplicates()
+    graph.sort_indices()
+    return ~_lone_links(graph.indptr.astype(np.int64), graph.indices.astype(np.int64), rows, cols)
+
+
 def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], np.ndarray]) -> Tracks:
     """Tracks from inlier matches between image indices (i, j)."""
     offsets = np.concatenate([[0], np.cumsum(num_keypoints)])
@@ -112,6 +156,8 @@ def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], n
     if not rows:
         return Tracks([], of_keypoint, slot_of_keypoint, np.zeros((0, 2), np.int64), np.zeros(1, np.int64))
     rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
+    keep = _without_lone_links(n, rows, cols)
+    rows, cols, weights = rows[keep], cols[keep], weights[keep]
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     sizes = np.bincount(labels)

@@ -84,6 +84,21 @@ def test_tracks_join_matches_and_split_inconsistent_ones():
         assert all(tracks.of_keypoint[i][j] == k for i, j in e)
 
 
+def test_a_wrong_match_between_two_points_seen_around_triangles_is_dropped():
+    """Points P (keypoint 0) and Q (keypoint 1) each matched in three images with every pair matched;
+    one wrong match joins P in image 0 to Q in image 5. Image 6 sees P along a chain of one pair only."""
+    pairs = {(a, b): np.array([[0, 0]]) for a, b in [(0, 1), (0, 2), (1, 2)]}
+    pairs |= {(a, b): np.array([[1, 1]]) for a, b in [(3, 4), (3, 5), (4, 5)]}
+    pairs[(0, 5)] = np.array([[0, 1]])
+    pairs[(2, 6)] = np.array([[0, 0]])
+    tracks = build_tracks([2] * 7, pairs)
+    found = sorted(sorted(map(tuple, e)) for e in tracks.elements)
+    assert found == [[(0, 0), (1, 0), (2, 0), (6, 0)], [(3, 1), (4, 1), (5, 1)]]
+    # the same link from a point seen in two images only (no triangle on its side) stays
+    del pairs[(0, 2)], pairs[(1, 2)], pairs[(2, 6)]
+    assert sorted(len(e) for e in build_tracks([2] * 7, pairs).elements) == [5]
+
+
 def test_bundle_adjustment_converges_with_noise_and_outliers():
     X, R, t, unified = ring_scene()
     oi, op, xy = observe(X, R, t, unified)
