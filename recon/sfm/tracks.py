@@ -4,9 +4,10 @@ A match whose two keypoints have no matched keypoint in common, while each lies 
 other matches (three keypoints matched to each other), is dropped first: a wrong match joins two
 points' observations so, and their track would otherwise carry both (the triangulation keeps one
 point and leaves the other's observations unused). A track seen only through chains of consecutive
-pairs has no triangles and is left whole. A component that still holds two keypoints of one image is split rather than dropped: its matches are
-joined again, pairs with more inliers first, skipping each join that would put two keypoints of one
-image into one track (a compiled union-find, ``_consistent_roots``).
+pairs has no triangles and is left whole. A component that still holds two keypoints of one image
+is split rather than dropped: its matches are joined again, pairs with more inliers first, skipping
+each join that would put two keypoints of one image into one track (a compiled union-find,
+``_consistent_roots``).
 """
 
 from __future__ import annotations
@@ -138,7 +139,7 @@ def _without_lone_links(n: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarra
     graph = (graph + graph.T).tocsr()
     graph.sum_duplicates()
     graph.sort_indices()
-    return ~_lone_links(graph.indptr.astype(np.int64), graph.indices.astype(np.int64), rows, cols)
+    return ~_lone_links(graph.indptr, graph.indices, rows, cols)
 
 
 def build_tracks(num_keypoints: list[int], pair_inliers: dict[tuple[int, int], np.ndarray]) -> Tracks:
