@@ -346,13 +346,16 @@ def test_triangulation_ignores_observations_joined_by_a_wrong_match():
     assert mapper._triangulate(model, [0]) == 1
     np.testing.assert_allclose(model.points[0], X[0], atol=1e-6)
     assert model.active[0].tolist() == [True] * 4 + [False] * 2
-    # with an anchor, only the pairs with its observation propose points: where that observation is
-    # one of the wrong ones, the point found (if any) agrees with it and not with the four others
+    # with an anchor, only the pairs with its observation propose points: from a right one the same
+    # point; where that observation is one of the wrong ones, none or one that agrees with it only
     for anchor in [2, 5]:
         fresh = Model(unified[None].copy(), R={i: R[i] for i in range(6)}, t={i: t[i] for i in range(6)})
-        mapper._triangulate(fresh, [0], anchor=anchor)
-        assert fresh.active[0][anchor]
-        assert (np.linalg.norm(fresh.points[0] - X[0]) < 1e-6) == (anchor == 2)
+        made = mapper._triangulate(fresh, [0], anchor=anchor)
+        if anchor == 2:
+            assert made == 1 and fresh.active[0].tolist() == [True] * 4 + [False] * 2
+            np.testing.assert_allclose(fresh.points[0], X[0], atol=1e-6)
+        else:
+            assert made == 0 or (fresh.active[0][anchor] and fresh.active[0][:4].sum() <= 1)
 
 
 def test_a_growing_model_retries_a_failed_track_only_once_it_has_new_observations(monkeypatch):
