@@ -701,10 +701,10 @@ class IncrementalMapper:
     def _final_maps(self, model: Model, fixed: set[int], loss_scale: float) -> list[np.ndarray]:
         """The final BA's free intrinsics: ``final_maps``, but a principal-point coordinate whose
         multiple correlation with the camera's other intrinsics exceeds ``max_principal_point_correlation``
-        (``recon.sfm.ba.intrinsics_correlation``, under the final BA's ``loss_scale``) stays fixed. Looking down at a survey from one tilt,
-        the principal point's coordinate along the tilt and the focal length fit the images almost
-        equally well (correlation 0.9999; on the real sets 0.45 at most, around a ring at one height
-        0.98): freed, it drifts."""
+        (``recon.sfm.ba.intrinsics_correlation``, under the final BA's ``loss_scale``) stays fixed.
+        Looking down at a survey from one tilt, the principal point's coordinate along the tilt and the
+        focal length fit the images almost equally well (correlation 0.9999; on the real sets 0.45 at
+        most, around a ring at one height 0.98): freed, it drifts."""
         if not {"cx", "cy"} <= self.final_free:
             return self.final_maps
         cameras = sorted(set(self.data.image_camera[list(model.R)].tolist()))
