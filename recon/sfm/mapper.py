@@ -196,11 +196,16 @@ class IncrementalMapper:
         R_of, t_of = self._pose_table(model)
         uv = self._normalised_elements(model, self.tracks.flat[rows])
         made = 0
-        for L in np.unique(counts[counts >= 2]):
-            mine = np.nonzero(counts == L)[0]
-            at = first[mine][:, None] + np.arange(L)  # (T, L) positions in rows
-            pairs = _observation_pairs(L) if anchor is None else _pairs_with_first(L)
-            made += self._triangulate_group(model, tracks[mine], rows[at], uv[at], pairs, R_of, t_of)
+        bound = _length_bounds(counts)
+        for L_max in np.unique(bound[counts >= 2]):
+            mine = np.nonzero((bound == L_max) & (counts >= 2))[0]
+            lengths = counts[mine]
+            # (T, L_max) positions in rows, a shorter track's padded with its last observation
+            at = first[mine][:, None] + np.minimum(np.arange(L_max), lengths[:, None] - 1)
+            pairs, usable = _pair_table(tuple(np.unique(lengths).tolist()), int(L_max), anchor is not None)
+            which = np.searchsorted(np.unique(lengths), lengths)
+            made += self._triangulate_group(model, tracks[mine], rows[at], uv[at], lengths,
+                                            pairs[which], usable[which], R_of, t_of)
         return made
 
     def _pose_table(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
@@ -221,49 +226,51 @@ class IncrementalMapper:
         return uv
 
     def _triangulate_group(self, model: Model, tracks: np.ndarray, flat_rows: np.ndarray, uv: np.ndarray,
-                           pairs: np.ndarray, R_of: np.ndarray, t_of: np.ndarray) -> int:
-        """``_triangulate`` for tracks with the same number L of registered observations, ``flat_rows``
-        (T, L) of ``tracks.flat``, ``uv`` (T, L, 2) their normalised coordinates, ``pairs`` (P, 2) the
-        observations (columns) whose points are the hypotheses; ``R_of``, ``t_of``: the registered
-        poses by image index."""
+                           lengths: np.ndarray, pairs: np.ndarray, usable: np.ndarray,
+                           R_of: np.ndarray, t_of: np.ndarray) -> int:
+        """``_triangulate`` for a group of T tracks of at most L registered observations: ``flat_rows``
+        (T, L) of ``tracks.flat`` (a track of ``lengths[k]`` < L observations padded with repeats of
+        its last one), ``uv`` (T, L, 2) their normalised coordinates, ``pairs`` (T, P, 2) the
+        observations (columns) whose points are the hypotheses where ``usable`` (T, P); ``R_of``,
+        ``t_of``: the registered poses by image index."""
         n_t, L = flat_rows.shape
+        t_idx = np.arange(n_t)
+        present = np.arange(L) < lengths[:, None]  # (T, L)
         obs = self.tracks.flat[flat_rows]  # (T, L, 2)
         images = obs[..., 0]
         Rs, ts = R_of[images], t_of[images]
         poses = R_of, t_of
         centres = -np.einsum("tlji,tlj->tli", Rs, ts)
-        n_p = len(pairs)
+        n_p = pairs.shape[1]
+        first, second = pairs[..., 0], pairs[..., 1]  # (T, P)
         rows = _dlt_rows(Rs, ts, uv)  # (T, L, 2, 4)
         normal = np.einsum("tlki,tlkj->tlij", rows, rows)  # (T, L, 4, 4): each observation's AᵀA
-        Xh = _null_vectors(normal[:, pairs[:, 0]] + normal[:, pairs[:, 1]])
+        Xh = _null_vectors(normal[t_idx[:, None], first] + normal[t_idx[:, None], second])
         X = Xh[..., :3] / np.where(np.abs(Xh[..., 3:]) < 1e-12, 1e-12, Xh[..., 3:])  # (T, P, 3)
         errors, depths = self._obs_errors(model, np.repeat(X, L, axis=1).reshape(-1, 3),
                                           np.repeat(obs[:, None], n_p, axis=1).reshape(-1, 2), poses)
         errors, depths = errors.reshape(n_t, n_p, L), depths.reshape(n_t, n_p, L)
-        inlier = (errors < self.opt.max_reproj_error) & (depths > 0)
-        angle = _ray_angles_deg(X.reshape(-1, 3), centres[:, pairs[:, 0]].reshape(-1, 3),
-                                centres[:, pairs[:, 1]].reshape(-1, 3)).reshape(n_t, n_p)
-        p_idx = np.arange(n_p)
-        valid = inlier[:, p_idx, pairs[:, 0]] & inlier[:, p_idx, pairs[:, 1]] & (angle >= self.opt.min_tri_angle_deg)
-        score = np.where(valid, inlier.sum(2) - 1e-3 * errors.clip(max=100).mean(2), -1)
-        t_idx = np.arange(n_t)
+        inlier = (errors < self.opt.max_reproj_error) & (depths > 0) & present[:, None, :]
+        angle = _ray_angles_deg(X.reshape(-1, 3), centres[t_idx[:, None], first].reshape(-1, 3),
+                                centres[t_idx[:, None], second].reshape(-1, 3)).reshape(n_t, n_p)
+        at_pair = t_idx[:, None], np.arange(n_p)
+        valid = (usable & inlier[(*at_pair, first)] & inlier[(*at_pair, second)]
+                 & (angle >= self.opt.min_tri_angle_deg))
+        mean_error = np.where(present[:, None, :], errors.clip(max=100), 0).sum(2) / lengths[:, None]
+        score = np.where(valid, inlier.sum(2) - 1e-3 * mean_error, -1)
         best = score.argmax(axis=1)
         use = inlier[t_idx, best]  # (T, L)
         X_best = X[t_idx, best]
-        for count in np.unique(use.sum(1)):
-            refine = np.nonzero(valid.any(1) & (use.sum(1) == count))[0] if count > 2 else []
-            if len(refine) == 0:
-                continue
-            Xr = _null_vectors(np.einsum("tl,tlij->tij", use[refine].astype(float), normal[refine]))
-            finite = np.abs(Xr[:, 3]) >= 1e-12
-            refine, Xr = refine[finite], Xr[finite, :3] / Xr[finite, 3:]
-            if len(refine) == 0:  # every refined point at infinity
-                continue
-            err, dep = self._obs_errors(model, np.repeat(Xr, count, axis=0), obs[refine][use[refine]], poses)
-            agree = ((err < self.opt.max_reproj_error) & (dep > 0)).reshape(len(refine), count).all(1)
-            X_best[refine[agree]] = Xr[agree]
+        # refine by DLT on the inliers where more than two agree, kept if they all still agree
+        refine = np.nonzero(valid.any(1) & (use.sum(1) > 2))[0]
+        Xr = _null_vectors(np.einsum("tl,tlij->tij", use[refine].astype(float), normal[refine]))
+        finite = np.abs(Xr[:, 3]) >= 1e-12
+        refine, Xr, mask = refine[finite], Xr[finite, :3] / Xr[finite, 3:], use[refine[finite]]
+        err, dep = self._obs_errors(model, np.repeat(Xr, L, axis=0), obs[refine].reshape(-1, 2), poses)
+        agree = (((err < self.opt.max_reproj_error) & (dep > 0)).reshape(-1, L) | ~mask).all(1)
+        X_best[refine[agree]] = Xr[agree]
         errors, depths = self._obs_errors(model, np.repeat(X_best, L, axis=0), obs.reshape(-1, 2), poses)
-        good = ((errors < self.opt.max_reproj_error) & (depths > 0)).reshape(n_t, L)
+        good = ((errors < self.opt.max_reproj_error) & (depths > 0)).reshape(n_t, L) & present
         keep = valid.any(1) & (good.sum(1) >= 2) & (_max_angles_deg(X_best, centres, good) >= self.opt.min_tri_angle_deg)
         slots = flat_rows - self.tracks.start[tracks][:, None]
         sizes = self.tracks.start[tracks + 1] - self.tracks.start[tracks]
@@ -753,16 +760,35 @@ def _observation_pairs(n: int) -> np.ndarray:
     pairs = np.stack([a, b], axis=1)
     if len(pairs) > MAX_TRIANGULATION_PAIRS:
         pairs = pairs[np.random.default_rng(n).choice(len(pairs), MAX_TRIANGULATION_PAIRS, replace=False)]
-    pairs.flags.writeable = False
     return pairs
+
+
+def _pairs_with_first(n: int) -> np.ndarray:
+    """Index pairs (0, b) of n observations."""
+    return np.stack([np.zeros(n - 1, np.int64), np.arange(1, n)], axis=1)
+
+
+def _length_bounds(counts: np.ndarray) -> np.ndarray:
+    """Per track length, the length of its group in ``_triangulate``: the next of 2, 3, 4, 6, 8, 12,
+    16, … (a group pads its tracks to at most 1.5 times their length)."""
+    power = 2 ** np.ceil(np.log2(np.maximum(counts, 2))).astype(np.int64)
+    return np.where(3 * power // 4 >= counts, 3 * power // 4, power)
 
 
 @cache
-def _pairs_with_first(n: int) -> np.ndarray:
-    """Index pairs (0, b) of n observations."""
-    pairs = np.stack([np.zeros(n - 1, np.int64), np.arange(1, n)], axis=1)
-    pairs.flags.writeable = False
-    return pairs
+def _pair_table(lengths: tuple[int, ...], L: int, anchored: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per track length in ``lengths`` (each ≤ L), its hypothesis pairs (``_pairs_with_first`` where
+    ``anchored``, else ``_observation_pairs``) padded to the count of length L's: (K, P, 2) pairs and
+    (K, P) whether each is one (the padding is pair (0, 1))."""
+    make = _pairs_with_first if anchored else _observation_pairs
+    n_p = len(make(L))
+    pairs = np.tile(np.array([0, 1]), (len(lengths), n_p, 1))
+    usable = np.zeros((len(lengths), n_p), bool)
+    for k, n in enumerate(lengths):
+        own = make(n)
+        pairs[k, : len(own)], usable[k, : len(own)] = own, True
+    pairs.flags.writeable = usable.flags.writeable = False
+    return pairs, usable
 
 
 def _dlt_rows(Rs, ts, uv) -> np.ndarray:
