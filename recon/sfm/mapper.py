@@ -66,6 +66,11 @@ class Model:
     ba_runs: int = 0
     visibility: Visibility | None = field(default=None, repr=False, compare=False)  # the mapper's; None: rebuild
 
+    def xyz(self, track_ids) -> np.ndarray:
+        """(n, 3) the points of the given tracks, in order."""
+        ids = list(track_ids)
+        return np.concatenate(list(map(self.points.__getitem__, ids))).reshape(-1, 3) if ids else np.zeros((0, 3))
+
 
 class Visibility:
     """A model's points seen from the tracks' side: which tracks have a point (``has``) and, per
@@ -125,7 +130,11 @@ class IncrementalMapper:
         self.n_images = len(data.keypoints)
         self.tracks = build_tracks([len(k) for k in data.keypoints],
                                    {k: g.inliers for k, g in data.geometries.items()})
-        self.normalised_cache: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}  # see _normalised
+        # see _normalised_rows: per row of tracks.flat its normalised coordinates, and the version of
+        # its camera's intrinsics they were unprojected with (an index in intrinsics_versions)
+        self.row_normalised = np.zeros((len(self.tracks.flat), 2))
+        self.row_version = np.full(len(self.tracks.flat), -1, np.int64)
+        self.intrinsics_versions: dict[tuple[int, bytes], int] = {}
         free = set()
         if not options.fix_intrinsics:
             if options.refine_focal:
@@ -142,23 +151,27 @@ class IncrementalMapper:
 
     # --- helpers --------------------------------------------------------------------------------
     def _normalised(self, model: Model, image: int, kp_idx: np.ndarray) -> np.ndarray:
-        """Normalised coordinates of keypoints. The keypoints in tracks are unprojected once per image
-        and intrinsics value; others (an initial pair's or a structure-less registration's inliers
-        outside any track) each time."""
-        cam = self.data.image_camera[image]
-        key = (image, model.unified[cam].tobytes())
-        if key not in self.normalised_cache:
-            if len(self.normalised_cache) > 4 * self.n_images:
-                self.normalised_cache.clear()
-            tracked = np.flatnonzero(self.tracks.of_keypoint[image] >= 0)
-            position = np.full(len(self.data.keypoints[image]), -1, np.int32)
-            position[tracked] = np.arange(len(tracked))
-            self.normalised_cache[key] = position, unproject(self.data.keypoints[image][tracked], model.unified[cam])
-        position, normalised = self.normalised_cache[key]
-        at = position[kp_idx]
-        if np.all(at >= 0):
-            return normalised[at]
-        return unproject(self.data.keypoints[image][kp_idx], model.unified[cam])
+        """Normalised coordinates of an image's keypoints: ``_normalised_rows`` where all are in
+        tracks; otherwise (an initial pair's or a structure-less registration's inliers outside any
+        track) unprojected each time."""
+        track = self.tracks.of_keypoint[image][kp_idx]
+        if np.all(track >= 0):
+            return self._normalised_rows(model, self.tracks.start[track] + self.tracks.slot_of_keypoint[image][kp_idx])
+        return unproject(self.data.keypoints[image][kp_idx], model.unified[self.data.image_camera[image]])
+
+    def _normalised_rows(self, model: Model, rows: np.ndarray) -> np.ndarray:
+        """Normalised coordinates (n, 2) of rows of ``tracks.flat``, each unprojected once per value
+        of its camera's intrinsics."""
+        cams = self.data.image_camera[self.tracks.flat[rows, 0]]
+        for cam in np.unique(cams):
+            key = (int(cam), model.unified[cam].tobytes())
+            version = self.intrinsics_versions.setdefault(key, len(self.intrinsics_versions))
+            mine = rows[cams == cam]
+            stale = mine[self.row_version[mine] != version]
+            if len(stale):
+                self.row_normalised[stale] = unproject(self.data.pixels(self.tracks.flat[stale]), model.unified[cam])
+                self.row_version[stale] = version
+        return self.row_normalised[rows]
 
     def _visibility(self, model: Model) -> Visibility:
         if model.visibility is None:
@@ -194,7 +207,7 @@ class IncrementalMapper:
             at = at[where]
             rows[first[tracks_of]], rows[at] = rows[at], rows[first[tracks_of]]
         R_of, t_of = self._pose_table(model)
-        uv = self._normalised_elements(model, self.tracks.flat[rows])
+        uv = self._normalised_rows(model, rows)
         made = 0
         bound = _length_bounds(counts)
         for L_max in np.unique(bound[counts >= 2]):
@@ -215,15 +228,6 @@ class IncrementalMapper:
         for i in model.R:
             R_of[i], t_of[i] = model.R[i], model.t[i]
         return R_of, t_of
-
-    def _normalised_elements(self, model: Model, elements: np.ndarray) -> np.ndarray:
-        """``_normalised`` of (image index, keypoint index) rows, (n, 2), one call per image."""
-        uv = np.empty((len(elements), 2))
-        by_image = np.argsort(elements[:, 0], kind="stable")
-        bounds = np.flatnonzero(np.diff(elements[by_image, 0])) + 1
-        for rows in np.split(by_image, bounds) if len(elements) else []:
-            uv[rows] = self._normalised(model, int(elements[rows[0], 0]), elements[rows, 1])
-        return uv
 
     def _triangulate_group(self, model: Model, tracks: np.ndarray, flat_rows: np.ndarray, uv: np.ndarray,
                            lengths: np.ndarray, pairs: np.ndarray, usable: np.ndarray,
@@ -383,7 +387,7 @@ class IncrementalMapper:
         if len(kps) < self.opt.abs_pose_min_inliers:
             reason = f"only {len(kps)} triangulated points visible (need {self.opt.abs_pose_min_inliers})"
             return self._register_structureless(model, image, kps, reason)
-        X = np.stack([model.points[int(tr[k])] for k in kps])
+        X = model.xyz(tr[kps].tolist())
         uv = self._normalised(model, image, kps)
         focal = model.unified[self.data.image_camera[image], :2].mean()
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(
@@ -414,7 +418,7 @@ class IncrementalMapper:
         tr = self.tracks.of_keypoint[image]
         reference = max(pairs, key=lambda p: len(p[1]))[0]
         c = Correspondences(
-            X=np.stack([model.points[int(tr[k])] for k in kps]) if len(kps) else np.zeros((0, 3)),
+            X=model.xyz(tr[kps].tolist()),
             uv=self._normalised(model, image, kps) if len(kps) else np.zeros((0, 2)),
             R=np.concatenate([np.repeat(model.R[o][None], len(kn), 0) for o, kn, _ in pairs]),
             t=np.concatenate([np.repeat(model.t[o][None], len(kn), 0) for o, kn, _ in pairs]),
@@ -441,7 +445,7 @@ class IncrementalMapper:
         """Activate the new image's observations of triangulated tracks that its pose agrees with."""
         tracks = self.tracks.of_keypoint[image][kps].astype(int)
         if len(tracks):
-            X = np.stack([model.points[track] for track in tracks])
+            X = model.xyz(tracks.tolist())
             err, depth = self._obs_errors(model, X, np.c_[np.full(len(kps), image), kps])
             agree = (err < self.opt.max_reproj_error) & (depth > 0)
             for track, slot in zip(tracks[agree], self.tracks.slot_of_keypoint[image][kps][agree]):
@@ -498,7 +502,7 @@ class IncrementalMapper:
         var = np.array([(variable is None or img in variable) and img not in fixed for img in images])
         problem = BAProblem(
             R=np.stack([model.R[i] for i in images]), t=np.stack([model.t[i] for i in images]),
-            points=np.stack([model.points[p] for p in point_ids]), unified=model.unified,
+            points=model.xyz(point_ids), unified=model.unified,
             param_maps=maps, obs_image=oi, obs_point=op, obs_xy=xy,
             image_camera=self.data.image_camera[images], variable_images=var,
         )
@@ -527,18 +531,15 @@ class IncrementalMapper:
         model.ba_runs += 1
         for k, img in enumerate(images):
             model.R[img], model.t[img] = problem.R[k], problem.t[k]
-        for n, p in enumerate(point_ids):
-            model.points[p] = problem.points[n]
-        self._filter(model, point_ids)
+        model.points.update(zip(point_ids, problem.points))
+        self._filter(model, point_ids, problem.points)
 
-    def _filter(self, model: Model, point_ids) -> None:
-        """Drop observations over the reprojection threshold, and points that lost support or angle."""
-        point_ids = [p for p in point_ids if p in model.points]
-        if not point_ids:
-            return
+    def _filter(self, model: Model, point_ids: list[int], points: np.ndarray) -> None:
+        """Drop observations over the reprojection threshold, and points that lost support or angle;
+        ``points`` (n, 3): those of the model's ``point_ids``."""
         rows, owner = self.tracks.active_rows(point_ids, model.active)
         el = self.tracks.flat[rows]
-        X = np.stack([model.points[p] for p in point_ids])[owner]
+        X = points[owner]
         R_of, t_of = self._pose_table(model)
         errors, depths = self._obs_errors(model, X, el, (R_of, t_of))
         bad = (errors >= self.opt.max_reproj_error) | (depths <= 0)
@@ -555,9 +556,11 @@ class IncrementalMapper:
         first = np.cumsum(counts) - counts
         drop = counts < 2
         cos_min = np.cos(np.radians(self.opt.min_tri_angle_deg))
-        for L in np.unique(counts[counts >= 2]):
-            mine = np.nonzero(counts == L)[0]
-            r = rays[first[mine][:, None] + np.arange(L)]  # (T, L, 3)
+        bound = _length_bounds(counts)
+        for L in np.unique(bound[counts >= 2]):
+            mine = np.nonzero((bound == L) & (counts >= 2))[0]
+            # (T, L, 3), a point with fewer rays padded with repeats of its last one
+            r = rays[first[mine][:, None] + np.minimum(np.arange(L), counts[mine][:, None] - 1)]
             drop[mine] = (r @ r.transpose(0, 2, 1)).min(axis=(1, 2)) > cos_min
         for n in np.nonzero(drop)[0]:
             del model.points[point_ids[n]], model.active[point_ids[n]]
@@ -696,7 +699,7 @@ class IncrementalMapper:
         if not point_ids or not self.opt.ba_loss_scale_sigmas:
             return self.opt.ba_loss_scale
         rows, owner = self.tracks.active_rows(point_ids, model.active)
-        X = np.stack([model.points[p] for p in point_ids])[owner]
+        X = model.xyz(point_ids)[owner]
         errors, _ = self._obs_errors(model, X, self.tracks.flat[rows], self._pose_table(model))
         sigma = float(np.median(errors)) / GAUSSIAN_MEDIAN_ERROR
         scale = max(self.opt.ba_loss_scale, self.opt.ba_loss_scale_sigmas * sigma)
