@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from functools import cache, cached_property
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -28,6 +28,7 @@ from recon.io.database import TwoViewConfig
 from recon.sfm.ba import BAOptions, BAProblem, intrinsics_correlation, solve
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import Tracks, build_tracks
+from recon.sfm.triangulation import MAX_PAIRS, hypothesis_pairs, triangulate_tracks
 
 _INITIAL_PAIR_CONFIGS = (TwoViewConfig.CALIBRATED, TwoViewConfig.UNCALIBRATED, TwoViewConfig.PLANAR)
 
@@ -130,11 +131,6 @@ class IncrementalMapper:
         self.n_images = len(data.keypoints)
         self.tracks = build_tracks([len(k) for k in data.keypoints],
                                    {k: g.inliers for k, g in data.geometries.items()})
-        # see _normalised_rows: per row of tracks.flat its normalised coordinates, and the version of
-        # its camera's intrinsics they were unprojected with (an index in intrinsics_versions)
-        self.row_normalised = np.zeros((len(self.tracks.flat), 2))
-        self.row_version = np.full(len(self.tracks.flat), -1, np.int64)
-        self.intrinsics_versions: dict[tuple[int, bytes], int] = {}
         free = set()
         if not options.fix_intrinsics:
             if options.refine_focal:
@@ -148,6 +144,19 @@ class IncrementalMapper:
         self.fixed_maps = [param_map(m, set()) for m in data.camera_models]
         self.failures: dict[int, str] = {}
         self.init_failure = ""  # why the last search found no initial pair
+
+    @property
+    def tracks(self) -> Tracks:
+        return self._tracks
+
+    @tracks.setter
+    def tracks(self, tracks: Tracks) -> None:
+        self._tracks = tracks
+        # see _normalised_rows: per row of tracks.flat its normalised coordinates, and the version of
+        # its camera's intrinsics they were unprojected with (an index in intrinsics_versions)
+        self.row_normalised = np.zeros((len(tracks.flat), 2))
+        self.row_version = np.full(len(tracks.flat), -1, np.int64)
+        self.intrinsics_versions: dict[tuple[int, bytes], int] = {}
 
     # --- helpers --------------------------------------------------------------------------------
     def _normalised(self, model: Model, image: int, kp_idx: np.ndarray) -> np.ndarray:
@@ -183,16 +192,11 @@ class IncrementalMapper:
         return self._visibility(model).has
 
     def _triangulate(self, model: Model, tracks, anchor: int | None = None) -> int:
-        """Robust triangulation of the tracks' registered observations; returns how many got a point.
-
-        Every pair of a track's observations (up to ``MAX_TRIANGULATION_PAIRS``) proposes a point;
-        the one that the most observations agree with (reprojection error, positive depth), from a
-        pair seeing it under at least the minimum angle, is refined by multi-view DLT on its inliers.
-        Observations that disagree (a wrong match joined into the track) stay inactive. Tracks are
-        processed together, grouped by their number of registered observations. With ``anchor`` (an
-        image that every track has an observation in: the one just registered), only the pairs with
-        that observation propose points: the others were tried when the track had one image less.
-        """
+        """Robust triangulation of the tracks' registered observations (``recon.sfm.triangulation``);
+        returns how many got a point. Observations that disagree with a track's point (a wrong match
+        joined into the track) stay inactive. With ``anchor`` (an image that every track has an
+        observation in: the one just registered), only the pairs with that observation propose
+        points: the others were tried when the track had one image less."""
         tracks = np.asarray(tracks, np.int64)
         registered = np.zeros(self.n_images, bool)
         registered[list(model.R)] = True
@@ -206,20 +210,22 @@ class IncrementalMapper:
             tracks_of, where = np.unique(owner[at], return_index=True)
             at = at[where]
             rows[first[tracks_of]], rows[at] = rows[at], rows[first[tracks_of]]
+        elements = self.tracks.flat[rows]
+        pool, pool_start = _hypothesis_pool(counts if anchor is None else counts[:0])
         R_of, t_of = self._pose_table(model)
-        uv = self._normalised_rows(model, rows)
-        made = 0
-        bound = _length_bounds(counts)
-        for L_max in np.unique(bound[counts >= 2]):
-            mine = np.nonzero((bound == L_max) & (counts >= 2))[0]
-            lengths = counts[mine]
-            # (T, L_max) positions in rows, a shorter track's padded with its last observation
-            at = first[mine][:, None] + np.minimum(np.arange(L_max), lengths[:, None] - 1)
-            pairs, usable = _pair_table(tuple(np.unique(lengths).tolist()), int(L_max), anchor is not None)
-            which = np.searchsorted(np.unique(lengths), lengths)
-            made += self._triangulate_group(model, tracks[mine], rows[at], uv[at], lengths,
-                                            pairs[which], usable[which], R_of, t_of)
-        return made
+        points, good, keep = triangulate_tracks(
+            first, counts, elements[:, 0], self._normalised_rows(model, rows), self.data.pixels(elements),
+            self.data.image_camera[elements[:, 0]], R_of, t_of, model.unified, anchor is not None, pool,
+            pool_start, self.opt.max_reproj_error, self.opt.min_tri_angle_deg)
+        for k in np.flatnonzero(keep):
+            track = int(tracks[k])
+            active = np.zeros(self.tracks.start[track + 1] - self.tracks.start[track], bool)
+            mine = slice(first[k], first[k] + counts[k])
+            active[rows[mine][good[mine]] - self.tracks.start[track]] = True
+            model.points[track] = points[k]
+            model.active[track] = active
+        self._visibility(model).add(tracks[keep])
+        return int(keep.sum())
 
     def _pose_table(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
         """The registered poses by image index, (n_images, 3, 3) and (n_images, 3); zero elsewhere."""
@@ -228,63 +234,6 @@ class IncrementalMapper:
         for i in model.R:
             R_of[i], t_of[i] = model.R[i], model.t[i]
         return R_of, t_of
-
-    def _triangulate_group(self, model: Model, tracks: np.ndarray, flat_rows: np.ndarray, uv: np.ndarray,
-                           lengths: np.ndarray, pairs: np.ndarray, usable: np.ndarray,
-                           R_of: np.ndarray, t_of: np.ndarray) -> int:
-        """``_triangulate`` for a group of T tracks of at most L registered observations: ``flat_rows``
-        (T, L) of ``tracks.flat`` (a track of ``lengths[k]`` < L observations padded with repeats of
-        its last one), ``uv`` (T, L, 2) their normalised coordinates, ``pairs`` (T, P, 2) the
-        observations (columns) whose points are the hypotheses where ``usable`` (T, P); ``R_of``,
-        ``t_of``: the registered poses by image index."""
-        n_t, L = flat_rows.shape
-        t_idx = np.arange(n_t)
-        present = np.arange(L) < lengths[:, None]  # (T, L)
-        obs = self.tracks.flat[flat_rows]  # (T, L, 2)
-        images = obs[..., 0]
-        Rs, ts = R_of[images], t_of[images]
-        poses = R_of, t_of
-        centres = -np.einsum("tlji,tlj->tli", Rs, ts)
-        n_p = pairs.shape[1]
-        first, second = pairs[..., 0], pairs[..., 1]  # (T, P)
-        rows = _dlt_rows(Rs, ts, uv)  # (T, L, 2, 4)
-        normal = np.einsum("tlki,tlkj->tlij", rows, rows)  # (T, L, 4, 4): each observation's AᵀA
-        Xh = _null_vectors(normal[t_idx[:, None], first] + normal[t_idx[:, None], second])
-        X = Xh[..., :3] / np.where(np.abs(Xh[..., 3:]) < 1e-12, 1e-12, Xh[..., 3:])  # (T, P, 3)
-        errors, depths = self._obs_errors(model, np.repeat(X, L, axis=1).reshape(-1, 3),
-                                          np.repeat(obs[:, None], n_p, axis=1).reshape(-1, 2), poses)
-        errors, depths = errors.reshape(n_t, n_p, L), depths.reshape(n_t, n_p, L)
-        inlier = (errors < self.opt.max_reproj_error) & (depths > 0) & present[:, None, :]
-        angle = _ray_angles_deg(X.reshape(-1, 3), centres[t_idx[:, None], first].reshape(-1, 3),
-                                centres[t_idx[:, None], second].reshape(-1, 3)).reshape(n_t, n_p)
-        at_pair = t_idx[:, None], np.arange(n_p)
-        valid = (usable & inlier[(*at_pair, first)] & inlier[(*at_pair, second)]
-                 & (angle >= self.opt.min_tri_angle_deg))
-        mean_error = np.where(present[:, None, :], errors.clip(max=100), 0).sum(2) / lengths[:, None]
-        score = np.where(valid, inlier.sum(2) - 1e-3 * mean_error, -1)
-        best = score.argmax(axis=1)
-        use = inlier[t_idx, best]  # (T, L)
-        X_best = X[t_idx, best]
-        # refine by DLT on the inliers where more than two agree, kept if they all still agree
-        refine = np.nonzero(valid.any(1) & (use.sum(1) > 2))[0]
-        Xr = _null_vectors(np.einsum("tl,tlij->tij", use[refine].astype(float), normal[refine]))
-        finite = np.abs(Xr[:, 3]) >= 1e-12
-        refine, Xr, mask = refine[finite], Xr[finite, :3] / Xr[finite, 3:], use[refine[finite]]
-        err, dep = self._obs_errors(model, np.repeat(Xr, L, axis=0), obs[refine].reshape(-1, 2), poses)
-        agree = (((err < self.opt.max_reproj_error) & (dep > 0)).reshape(-1, L) | ~mask).all(1)
-        X_best[refine[agree]] = Xr[agree]
-        errors, depths = self._obs_errors(model, np.repeat(X_best, L, axis=0), obs.reshape(-1, 2), poses)
-        good = ((errors < self.opt.max_reproj_error) & (depths > 0)).reshape(n_t, L) & present
-        keep = valid.any(1) & (good.sum(1) >= 2) & (_max_angles_deg(X_best, centres, good) >= self.opt.min_tri_angle_deg)
-        slots = flat_rows - self.tracks.start[tracks][:, None]
-        sizes = self.tracks.start[tracks + 1] - self.tracks.start[tracks]
-        for k in np.nonzero(keep)[0]:
-            active = np.zeros(sizes[k], bool)
-            active[slots[k][good[k]]] = True
-            model.points[int(tracks[k])] = X_best[k]
-            model.active[int(tracks[k])] = active
-        self._visibility(model).add(tracks[keep])
-        return int(keep.sum())
 
     def _obs_errors(self, model: Model, X: np.ndarray, elements: np.ndarray, poses=None):
         """Reprojection errors (pixels) and depths of point(s) X — one (3,) or one per element — in
@@ -752,58 +701,26 @@ class IncrementalMapper:
         return {image, *(int(b) for b in best)}
 
 
-MAX_TRIANGULATION_PAIRS = 64
 GAUSSIAN_MEDIAN_ERROR = float(np.sqrt(2 * np.log(2)))  # median norm of a 2-D N(0, I) error
 
 
-@cache
-def _observation_pairs(n: int) -> np.ndarray:
-    """Index pairs (a < b) of n observations; a fixed subset when there are too many."""
-    a, b = np.triu_indices(n, 1)
-    pairs = np.stack([a, b], axis=1)
-    if len(pairs) > MAX_TRIANGULATION_PAIRS:
-        pairs = pairs[np.random.default_rng(n).choice(len(pairs), MAX_TRIANGULATION_PAIRS, replace=False)]
-    return pairs
-
-
-def _pairs_with_first(n: int) -> np.ndarray:
-    """Index pairs (0, b) of n observations."""
-    return np.stack([np.zeros(n - 1, np.int64), np.arange(1, n)], axis=1)
-
-
 def _length_bounds(counts: np.ndarray) -> np.ndarray:
-    """Per track length, the length of its group in ``_triangulate``: the next of 2, 3, 4, 6, 8, 12,
-    16, … (a group pads its tracks to at most 1.5 times their length)."""
+    """Per count, the size its group is padded to: the next of 2, 3, 4, 6, 8, 12, 16, … (at most
+    1.5 times the count)."""
     power = 2 ** np.ceil(np.log2(np.maximum(counts, 2))).astype(np.int64)
     return np.where(3 * power // 4 >= counts, 3 * power // 4, power)
 
 
-@cache
-def _pair_table(lengths: tuple[int, ...], L: int, anchored: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Per track length in ``lengths`` (each ≤ L), its hypothesis pairs (``_pairs_with_first`` where
-    ``anchored``, else ``_observation_pairs``) padded to the count of length L's: (K, P, 2) pairs and
-    (K, P) whether each is one (the padding is pair (0, 1))."""
-    make = _pairs_with_first if anchored else _observation_pairs
-    n_p = len(make(L))
-    pairs = np.tile(np.array([0, 1]), (len(lengths), n_p, 1))
-    usable = np.zeros((len(lengths), n_p), bool)
+def _hypothesis_pool(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``triangulate_tracks``' ``pool`` and ``pool_start`` for tracks of these lengths: the
+    ``hypothesis_pairs`` of each length with more than ``MAX_PAIRS`` pairs."""
+    lengths = [int(n) for n in np.unique(counts) if n * (n - 1) // 2 > MAX_PAIRS]
+    pool_start = np.full(max(lengths, default=0) + 1, -1, np.int64)
+    pool = [np.zeros((0, 2), np.int64)]
     for k, n in enumerate(lengths):
-        own = make(n)
-        pairs[k, : len(own)], usable[k, : len(own)] = own, True
-    pairs.flags.writeable = usable.flags.writeable = False
-    return pairs, usable
-
-
-def _dlt_rows(Rs, ts, uv) -> np.ndarray:
-    """The two DLT rows u·P₃ − P₁, v·P₃ − P₂ of each observation: (..., 2, 4) for (..., 3, 3) poses."""
-    P = np.concatenate([Rs, ts[..., None]], axis=-1)
-    return np.stack([uv[..., :1] * P[..., 2, :] - P[..., 0, :], uv[..., 1:] * P[..., 2, :] - P[..., 1, :]], axis=-2)
-
-
-def _null_vectors(normal: np.ndarray) -> np.ndarray:
-    """Unit vectors X minimising ‖A X‖ from the normal matrices AᵀA (..., 4, 4) of DLT systems: their
-    eigenvectors of the smallest eigenvalue (the last right singular vectors of A)."""
-    return np.linalg.eigh(normal)[1][..., :, 0]
+        pool_start[n] = k * MAX_PAIRS
+        pool.append(hypothesis_pairs(n))
+    return np.concatenate(pool), pool_start
 
 
 def _triangulate_two(n1, n2, R, t) -> np.ndarray:
@@ -817,15 +734,6 @@ def _ray_angles_deg(X: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray
     r1, r2 = X - c1, X - c2
     cos = (r1 * r2).sum(1) / np.maximum(np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1), 1e-12)
     return np.degrees(np.arccos(np.clip(cos, -1, 1)))
-
-
-def _max_angles_deg(X: np.ndarray, centres: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Per point X (T, 3): the largest angle between its rays from the centres (T, L, 3) where ``mask``."""
-    rays = X[:, None] - centres
-    rays /= np.maximum(np.linalg.norm(rays, axis=2, keepdims=True), 1e-12)
-    cos = np.clip(rays @ rays.transpose(0, 2, 1), -1, 1)
-    cos[~(mask[:, :, None] & mask[:, None, :])] = 1.0
-    return np.degrees(np.arccos(cos.min(axis=(1, 2))))
 
 
 def load_compiled_loops() -> None:
@@ -842,3 +750,10 @@ def load_compiled_loops() -> None:
     xy = project(np.einsum("nij,nj->ni", R[oi], X[op]) + t[oi], unified[0])
     solve(BAProblem(R, t, X + 0.01, unified, [param_map(2, {"f", "k"})], oi, op, xy, np.zeros(3, np.int64),
                     np.array([False, True, True])), BAOptions(max_iterations=2))
+    by_point = np.argsort(op, kind="stable")
+    Xc = np.einsum("nij,nj->ni", R[oi], X[op]) + t[oi]
+    first = np.arange(0, len(oi), 3)
+    for anchored in (False, True):
+        triangulate_tracks(first, np.full(len(X), 3), oi[by_point], (Xc[:, :2] / Xc[:, 2:])[by_point], xy[by_point],
+                           np.zeros(len(oi), np.int64), R, t, unified, anchored, np.zeros((0, 2), np.int64),
+                           np.zeros(1, np.int64), 4.0, 1.5)
