@@ -28,6 +28,7 @@ from recon.sfm.ba_kernels import (
     normal_equations,
     point_steps,
     reduced_system,
+    reprojection_errors,
     row_bounds,
 )
 
@@ -72,6 +73,13 @@ def total_cost(p: BAProblem, options: BAOptions | None = None) -> float:
     return cauchy_cost(p.R, p.t, p.points, p.unified, np.ascontiguousarray(p.obs_image, np.int64),
                        np.ascontiguousarray(p.obs_point, np.int64), np.ascontiguousarray(p.obs_xy, np.float64),
                        np.ascontiguousarray(p.image_camera, np.int64), s2)
+
+
+def observation_errors(p: BAProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Per observation of the problem: its reprojection error (px) and depth."""
+    return reprojection_errors(p.R, p.t, p.points, p.unified, np.ascontiguousarray(p.obs_image, np.int64),
+                               np.ascontiguousarray(p.obs_point, np.int64), np.ascontiguousarray(p.obs_xy, np.float64),
+                               np.ascontiguousarray(p.image_camera, np.int64))
 
 
 def _camera_columns(p: BAProblem, pose_col, intr_col, intr_k, n_c: int) -> np.ndarray:

@@ -30,6 +30,33 @@ def _project_one(X0, X1, X2, P):
 
 
 @njit(cache=True, error_model="numpy")
+def error_and_depth(X, R, t, P, pixel):
+    """Reprojection error (px) and depth of world point X (3,) in a camera R (3, 3), t (3,), P (8,)
+    observing it at ``pixel`` (a point at or behind the camera plane is projected from (1e-9, 1e-9,
+    1e-9), as ``recon.sfm.mapper`` does)."""
+    x0 = R[0, 0] * X[0] + R[0, 1] * X[1] + R[0, 2] * X[2] + t[0]
+    x1 = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
+    x2 = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
+    if x2 > 1e-9:
+        u, v = _project_one(x0, x1, x2, P)
+    else:
+        u, v = _project_one(1e-9, 1e-9, 1e-9, P)
+    ex, ey = u - pixel[0], v - pixel[1]
+    return np.sqrt(ex * ex + ey * ey), x2
+
+
+@njit(cache=True, error_model="numpy")
+def reprojection_errors(R, t, points, unified, obs_image, obs_point, obs_xy, image_camera):
+    """Per observation, ``error_and_depth``: (n,) errors and (n,) depths."""
+    n = len(obs_image)
+    errors, depths = np.empty(n), np.empty(n)
+    for k in range(n):
+        i = obs_image[k]
+        errors[k], depths[k] = error_and_depth(points[obs_point[k]], R[i], t[i], unified[image_camera[i]], obs_xy[k])
+    return errors, depths
+
+
+@njit(cache=True, error_model="numpy")
 def cauchy_cost(R, t, points, unified, obs_image, obs_point, obs_xy, image_camera, s2):
     """Σ s² log(1 + ‖r‖²/s²) over all observations."""
     total = 0.0

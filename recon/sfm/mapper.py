@@ -25,7 +25,13 @@ from recon.camera.projection import (
 )
 from recon.config import SfmOptions
 from recon.io.database import TwoViewConfig
-from recon.sfm.ba import BAOptions, BAProblem, intrinsics_correlation, solve
+from recon.sfm.ba import (
+    BAOptions,
+    BAProblem,
+    intrinsics_correlation,
+    observation_errors,
+    solve,
+)
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import Tracks, build_tracks
 from recon.sfm.triangulation import MAX_PAIRS, hypothesis_pairs, triangulate_tracks
@@ -424,7 +430,8 @@ class IncrementalMapper:
     # --- bundle adjustment ----------------------------------------------------------------------
     def _problem(self, model: Model, variable: set[int] | None, fixed: set[int], maps: list[np.ndarray]):
         """The BA problem of the model's images (``variable``: only those and the points they see) with
-        the intrinsics free as ``maps`` says; also its image and point ids. None without points."""
+        the intrinsics free as ``maps`` says; also its image and point ids and the rows of
+        ``tracks.flat`` of its observations. None without points."""
         images = sorted(model.R)
         img_index = np.full(self.n_images, -1)
         img_index[images] = np.arange(len(images))
@@ -455,7 +462,7 @@ class IncrementalMapper:
             param_maps=maps, obs_image=oi, obs_point=op, obs_xy=xy,
             image_camera=self.data.image_camera[images], variable_images=var,
         )
-        return problem, images, point_ids
+        return problem, images, point_ids, rows
 
     def _bundle_adjust(self, model: Model, variable: set[int] | None, refine_intrinsics: bool,
                        fixed: set[int], final: bool = False, last: bool | None = None,
@@ -467,7 +474,7 @@ class IncrementalMapper:
         built = self._problem(model, variable, fixed, maps)
         if built is None:
             return
-        problem, images, point_ids = built
+        problem, images, point_ids, rows = built
         if variable is not None:  # local: a few iterations, the global ones finish the job
             ba = BAOptions(self.opt.growth_ba_loss_scale, self.opt.local_ba_max_iterations, 1e-4)
         else:
@@ -481,25 +488,23 @@ class IncrementalMapper:
         for k, img in enumerate(images):
             model.R[img], model.t[img] = problem.R[k], problem.t[k]
         model.points.update(zip(point_ids, problem.points))
-        self._filter(model, point_ids, problem.points)
+        self._filter(model, problem, point_ids, rows)
 
-    def _filter(self, model: Model, point_ids: list[int], points: np.ndarray) -> None:
-        """Drop observations over the reprojection threshold, and points that lost support or angle;
-        ``points`` (n, 3): those of the model's ``point_ids``."""
-        rows, owner = self.tracks.active_rows(point_ids, model.active)
-        el = self.tracks.flat[rows]
-        X = points[owner]
-        R_of, t_of = self._pose_table(model)
-        errors, depths = self._obs_errors(model, X, el, (R_of, t_of))
+    def _filter(self, model: Model, problem: BAProblem, point_ids: list[int], rows: np.ndarray) -> None:
+        """After a BA (``_problem``'s ``problem``, ``point_ids`` and ``rows``, already copied into the
+        model): drop observations over the reprojection threshold, and points that lost support or angle."""
+        owner = problem.obs_point
+        X = problem.points[owner]
+        errors, depths = observation_errors(problem)
         bad = (errors >= self.opt.max_reproj_error) | (depths <= 0)
         ids = np.asarray(point_ids, np.int64)
         for n in np.nonzero(bad)[0]:
             track = int(ids[owner[n]])
             model.active[track][rows[n] - self.tracks.start[track]] = False
         # unit rays from the camera centres of the kept observations, for the largest angle per point
-        centre = -np.einsum("nji,nj->ni", R_of, t_of)
+        centre = -np.einsum("nji,nj->ni", problem.R, problem.t)
         kept, kept_owner = ~bad, owner[~bad]
-        rays = X[kept] - centre[el[kept, 0]]
+        rays = X[kept] - centre[problem.obs_image[kept]]
         rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
         counts = np.bincount(kept_owner, minlength=len(point_ids))
         first = np.cumsum(counts) - counts
