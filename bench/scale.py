@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -187,6 +188,7 @@ def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES) 
         for n in sizes:
             database = Path(tmp) / f"{scene}_{n}.db"
             gt = write_synthetic_database(scene, n, database)
+            os.sync()  # the database on disk before the first side runs, not flushed while it does
             for side in sides:
                 run = map_in_fresh_process(side, database, Path(tmp) / f"{side}_{n}")
                 times[side][n] = run["wall_s"]

@@ -23,6 +23,7 @@ from recon.sfm.ba import (
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import build_tracks
+from recon.sfm.triangulation import smallest_eigenvector
 
 
 def ring_scene(n_img=10, n_pt=1500, seed=0, focal=800.0, k=-0.05):
@@ -70,6 +71,23 @@ def test_triangulation_is_exact_without_noise_for_tracks_of_every_length():
         k = int(el[0, 1])
         assert len(el) == k + 2 and model.active[track].all()
         np.testing.assert_allclose(model.points[track], X[k], atol=1e-9)
+
+
+def test_smallest_eigenvector_matches_lapack_on_nearly_singular_normal_matrices():
+    """The compiled Jacobi solver against LAPACK's eigh on DLT-like normal matrices AᵀA, from exactly
+    singular (a point seen without noise) to well conditioned; the error bound is LAPACK's own,
+    machine precision over the gap between the two smallest eigenvalues."""
+    rng = np.random.default_rng(3)
+    for k in range(500):
+        A = rng.normal(size=(4, 4)) * 10.0 ** rng.uniform(-3, 3, 4)
+        if k % 2:  # the last column a combination of the others: null vector (x, 1)
+            A[:, 3] = A[:, :3] @ rng.normal(size=3) * (1 + 1e-6 * rng.normal())
+        N = A.T @ A
+        values, vectors = np.linalg.eigh(N)
+        v = smallest_eigenvector(N)
+        assert abs(np.linalg.norm(v) - 1) < 1e-12
+        gap = (values[1] - values[0]) / values[-1]
+        assert min(np.linalg.norm(v - vectors[:, 0]), np.linalg.norm(v + vectors[:, 0])) < 1e-13 / gap
 
 
 def test_tracks_join_matches_and_split_inconsistent_ones():
