@@ -2,7 +2,7 @@
 
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
     python bench/scale.py --sequence N [--cluster-size C]   (cluster-split SfM only; default 200, 50)
-    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial] [--sides S1,S2]   (mapping time by N)
+    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial] [--sides S1,S2] [--repeat K]   (mapping time by N)
     python bench/scale.py --end-to-end N [--scene-dir DIR]   (rendered aerial survey: features → sparse)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
@@ -12,10 +12,13 @@ wall time, images registered and pose accuracy against the true cameras.
 
 ``--mapping``: a synthetic scene at each N (``recon/synthetic/tracks.py``: the street sequence, or
 an aerial survey grid), written to a COLMAP database; our incremental and global mappers, pycolmap's
-incremental mapper and pycolmap's global mapper (GLOMAP) each read it in a fresh process. Prints per N and side the mapping wall time (database read included, imports not), the
-process's peak RSS, the images registered in the largest model and AUC@1/5/10 against the true
-cameras; then the growth exponent of each side's time (least-squares slope of log time on log N,
-over N ≥ 100) and our time over COLMAP's incremental one. One local worker runs in-process
+incremental mapper and pycolmap's global mapper (GLOMAP) each read it in a fresh process. Prints per
+N and side the mapping wall time (database read included, imports not) and CPU time (all the
+process's threads; steadier than wall time where the machine is shared), the process's peak RSS,
+the images registered in the largest model and AUC@1/5/10 against the true cameras; then our times
+over COLMAP's and GLOMAP's and the growth exponent of each side's times (least-squares slope of log
+time on log N, over N ≥ 100). ``--repeat K``: K sweeps over every N and side, one after the other,
+the fastest of each counting. One local worker runs in-process
 and is held to one thread here (OpenCV would otherwise use every core), so the ratio is one core
 against two. Each configuration runs in a fresh Python process from a fresh workspace; the sparse
 model for the dense stage is computed once and copied.
@@ -129,7 +132,8 @@ def write_synthetic_database(scene: str, n_images: int, path: Path):
 
 
 def map_side(side: str, database: str, out: str) -> dict:
-    """One mapper on the database, in this (fresh) process: wall time, peak RSS, poses by name."""
+    """One mapper on the database, in this (fresh) process: wall time, CPU time (all threads), peak
+    RSS, poses by name."""
     from recon.executor import peak_rss_mb
     from recon.io.database import Database
 
@@ -139,13 +143,13 @@ def map_side(side: str, database: str, out: str) -> dict:
         from recon.sfm.mapper import IncrementalMapper
         from recon.stages.sfm import load_input
 
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         with Database(Path(database), readonly=True) as db:
             data, images, _ = load_input(db)
         mapper = GlobalMapper if side == "recon-global" else IncrementalMapper
         result = mapper(data, SfmOptions(max_cluster_size=0, mapper=side.removeprefix("recon-"))).run()
         model = max(result.models, key=lambda m: len(m.R))
-        wall = time.perf_counter() - start
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         poses = {images[i].name: (model.R[i], model.t[i]) for i in model.R}
     else:
         import pycolmap
@@ -155,12 +159,12 @@ def map_side(side: str, database: str, out: str) -> dict:
         pycolmap.logging.minloglevel = 2
         Path(out).mkdir(parents=True, exist_ok=True)
         mapper = pycolmap.incremental_mapping if side == "colmap" else pycolmap.global_mapping
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         models = mapper(database, out, out)
-        wall = time.perf_counter() - start
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         best = max(models.values(), key=lambda m: m.num_reg_images()) if models else None
         poses = poses_of(best) if best is not None else {}
-    return {"wall_s": wall, "peak_rss_mb": peak_rss_mb(), "poses": poses}
+    return {"wall_s": wall, "cpu_s": cpu, "peak_rss_mb": peak_rss_mb(), "poses": poses}
 
 
 SIDES = ("recon-incremental", "colmap", "recon-global", "glomap")
@@ -175,37 +179,45 @@ def map_in_fresh_process(side: str, database: Path, out: Path) -> dict:
         return pool.submit(map_side, side, str(database), str(out)).result()
 
 
-def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES) -> None:
+def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES, repeat: int = 1) -> None:
     """Mapping time by N: ours against pycolmap's incremental and global mappers (module docstring);
-    ``sides``: some of ``SIDES``."""
+    ``sides``: some of ``SIDES``; ``repeat``: sweeps over every N and side, one after the other, of
+    which each side's fastest run at each N counts (a drift of the machine's speed during a sweep
+    then biases no N)."""
     from recon.eval.poses import evaluate_poses
 
     print(f"synthetic {scene}, mapping only: each side reads the same database in a fresh process")
-    times = {s: {} for s in sides}
-    print(f"{'N':>4} {'side':<17} {'map s':>8} {'peak MiB':>8} {'registered':>10} {'AUC@1':>6} {'AUC@5':>6} "
-          f"{'AUC@10':>6} {'rot° med':>8}")
+    wall = {s: {} for s in sides}
+    cpu = {s: {} for s in sides}
+    print(f"{'N':>4} {'side':<17} {'map s':>8} {'cpu s':>8} {'peak MiB':>8} {'registered':>10} {'AUC@1':>6} "
+          f"{'AUC@5':>6} {'AUC@10':>6} {'rot° med':>8}")
     with tempfile.TemporaryDirectory() as tmp:
-        for n in sizes:
-            database = Path(tmp) / f"{scene}_{n}.db"
-            gt = write_synthetic_database(scene, n, database)
-            os.sync()  # the database on disk before the first side runs, not flushed while it does
-            for side in sides:
-                run = map_in_fresh_process(side, database, Path(tmp) / f"{side}_{n}")
-                times[side][n] = run["wall_s"]
-                m = evaluate_poses(run["poses"], gt) if len(run["poses"]) >= 3 else None
-                auc = (f"{m['auc1']:>6.1f} {m['auc5']:>6.1f} {m['auc10']:>6.1f} {m['rot_err_deg_median']:>8.3f}"
-                       if m else f"{'-':>6} {'-':>6} {'-':>6} {'-':>8}")
-                print(f"{n:>4} {side:<17} {run['wall_s']:>8.1f} {run['peak_rss_mb']:>8.0f} "
-                      f"{len(run['poses']):>6}/{n:<3} {auc}", flush=True)
-            for ours, theirs in (("recon-incremental", "colmap"), ("recon-global", "glomap")):
-                if ours in sides and theirs in sides:
-                    print(f"{n:>4} mapping time, {ours} over {theirs}: {times[ours][n] / times[theirs][n]:.2f}",
-                          flush=True)
+        truth = {n: write_synthetic_database(scene, n, Path(tmp) / f"{scene}_{n}.db") for n in sizes}
+        os.sync()  # the databases on disk before the first side runs, not flushed while it does
+        for sweep in range(repeat):
+            for n in sizes:
+                for side in sides:
+                    run = map_in_fresh_process(side, Path(tmp) / f"{scene}_{n}.db", Path(tmp) / f"{side}_{n}_{sweep}")
+                    wall[side][n] = min(wall[side].get(n, np.inf), run["wall_s"])
+                    cpu[side][n] = min(cpu[side].get(n, np.inf), run["cpu_s"])
+                    m = evaluate_poses(run["poses"], truth[n]) if len(run["poses"]) >= 3 else None
+                    auc = (f"{m['auc1']:>6.1f} {m['auc5']:>6.1f} {m['auc10']:>6.1f} {m['rot_err_deg_median']:>8.3f}"
+                           if m else f"{'-':>6} {'-':>6} {'-':>6} {'-':>8}")
+                    print(f"{n:>4} {side:<17} {run['wall_s']:>8.1f} {run['cpu_s']:>8.1f} {run['peak_rss_mb']:>8.0f} "
+                          f"{len(run['poses']):>6}/{n:<3} {auc}", flush=True)
+    if repeat > 1:
+        print(f"fastest of {repeat} sweeps:")
+    for n in sizes:
+        for ours, theirs in (("recon-incremental", "colmap"), ("recon-global", "glomap")):
+            if ours in sides and theirs in sides:
+                print(f"{n:>4} mapping time, {ours} over {theirs}: {wall[ours][n] / wall[theirs][n]:.2f} "
+                      f"({wall[ours][n]:.1f} / {wall[theirs][n]:.1f} s; cpu {cpu[ours][n] / cpu[theirs][n]:.2f})")
     large = [n for n in sizes if n >= 100]
     if len(large) >= 2:
         for side in sides:
-            slope = np.polyfit(np.log(large), np.log([times[side][n] for n in large]), 1)[0]
-            print(f"growth exponent of {side} mapping time, N = {large[0]}..{large[-1]}: {slope:.2f}")
+            slopes = [np.polyfit(np.log(large), np.log([t[side][n] for n in large]), 1)[0] for t in (wall, cpu)]
+            print(f"growth exponent of {side} mapping time, N = {large[0]}..{large[-1]}: {slopes[0]:.2f} "
+                  f"(cpu time: {slopes[1]:.2f})")
 
 
 def end_to_end(n_views: int, scene_dir: Path) -> None:
@@ -262,10 +274,11 @@ def main() -> int:
         sizes = sys.argv[2] if len(sys.argv) > 2 and not sys.argv[2].startswith("--") else "50,100,200,400"
         scene = sys.argv[sys.argv.index("--scene") + 1] if "--scene" in sys.argv else "sequence"
         sides = tuple(sys.argv[sys.argv.index("--sides") + 1].split(",")) if "--sides" in sys.argv else SIDES
+        repeat = int(sys.argv[sys.argv.index("--repeat") + 1]) if "--repeat" in sys.argv else 1
         if set(sides) - set(SIDES):
             print(f"--sides: each of {', '.join(SIDES)}", file=sys.stderr)
             return 2
-        mapping_scale([int(n) for n in sizes.split(",")], scene, sides)
+        mapping_scale([int(n) for n in sizes.split(",")], scene, sides, repeat)
         return 0
     if sys.argv[1:2] == ["--sequence"]:
         n = int(sys.argv[2]) if len(sys.argv) > 2 else 200
