@@ -32,6 +32,7 @@ from recon.sfm.ba import (
     observation_errors,
     solve,
 )
+from recon.sfm.ba_kernels import reprojection_errors
 from recon.sfm.structureless import Correspondences, register_structureless
 from recon.sfm.tracks import Tracks, build_tracks
 from recon.sfm.triangulation import MAX_PAIRS, hypothesis_pairs, triangulate_tracks
@@ -217,7 +218,8 @@ class IncrementalMapper:
             at = at[where]
             rows[first[tracks_of]], rows[at] = rows[at], rows[first[tracks_of]]
         elements = self.tracks.flat[rows]
-        pool, pool_start = _hypothesis_pool(counts if anchor is None else counts[:0])
+        # anchored: the pairs with the first observation, never a subset
+        pool, pool_start = _hypothesis_pool(counts if anchor is None else np.zeros(0, np.int64))
         R_of, t_of = self._pose_table(model)
         points, good, keep = triangulate_tracks(
             first, counts, elements[:, 0], self._normalised_rows(model, rows), self.data.pixels(elements),
@@ -245,12 +247,11 @@ class IncrementalMapper:
         """Reprojection errors (pixels) and depths of point(s) X — one (3,) or one per element — in
         the images of ``elements`` (rows of image index, keypoint index); ``poses``: ``_pose_table(model)``
         where the caller has it."""
-        imgs = elements[:, 0]
         R_of, t_of = poses if poses is not None else self._pose_table(model)
-        R, t = R_of[imgs], t_of[imgs]
-        Xc = np.einsum("nij,nj->ni", R, np.broadcast_to(X, (len(imgs), 3))) + t
-        pix = project(np.where(Xc[:, 2:] > 1e-9, Xc, 1e-9), model.unified[self.data.image_camera[imgs]])
-        return np.linalg.norm(pix - self.data.pixels(elements), axis=1), Xc[:, 2]
+        points = np.ascontiguousarray(np.broadcast_to(X, (len(elements), 3)), np.float64)
+        return reprojection_errors(R_of, t_of, points, model.unified, np.ascontiguousarray(elements[:, 0], np.int64),
+                                   np.arange(len(elements)), self.data.pixels(elements),
+                                   np.asarray(self.data.image_camera, np.int64))
 
     # --- initialisation -------------------------------------------------------------------------
     def _initial_pair(self, excluded: set[int]):

@@ -117,6 +117,7 @@ def triangulate_tracks(first, counts, images, uv, pixels, cameras, R_of, t_of, u
     centre = np.zeros((longest, 3))
     inlier = np.zeros(longest, np.bool_)
     use = np.zeros(longest, np.bool_)
+    row1, row2 = np.empty(4), np.empty(4)  # an observation's two DLT rows
     for k in range(n_t):
         L, f = counts[k], first[k]
         if L < 2:
@@ -126,8 +127,6 @@ def triangulate_tracks(first, counts, images, uv, pixels, cameras, R_of, t_of, u
             R, t = R_of[img], t_of[img]
             for i in range(3):
                 centre[l, i] = -(R[0, i] * t[0] + R[1, i] * t[1] + R[2, i] * t[2])
-            row1 = np.empty(4)
-            row2 = np.empty(4)
             for j in range(4):
                 p1 = R[0, j] if j < 3 else t[0]
                 p2 = R[1, j] if j < 3 else t[1]
