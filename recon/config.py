@@ -145,6 +145,9 @@ class SfmOptions:
         2.4, "... or this many times the residuals' robust σ, if larger (2.4: Cauchy's 95 % efficiency "
         "under Gaussian noise; 0: off)", min=0)
     growth_ba_loss_scale: float = option(3.0, "... and of the BAs while the model grows (px)", above=0)
+    final_max_reproj_error_sigmas: float = option(
+        5.0, "the incremental mapper's final rounds drop observations over this many times the residuals' "
+        "robust σ where that is below max_reproj_error (5: a Gaussian error beyond it has odds 4e-6; 0: off)", min=0)
     ba_max_iterations: int = option(50, "iterations of a global bundle adjustment", min=1)
     ba_function_tolerance: float = option(1e-4, "global BAs while the model grows stop at this relative decrease",
                                           above=0)

@@ -618,10 +618,23 @@ class IncrementalMapper:
                 self.opt = options
 
     def _finish(self, model: Model, fixed: set[int]) -> None:
-        for _ in range(2):
-            self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
-            self._retriangulate(model)
-        self._final_bundle_adjustment(model, fixed)
+        """Two rounds of global BA and retriangulation, then the final BA, all filtering at
+        ``final_max_reproj_error_sigmas`` times the errors' σ where that is below ``max_reproj_error``:
+        under Gaussian noise no good observation lies beyond it, and what does (a wrong match that
+        reprojects within a few pixels, a keypoint off its point) pulls the poses."""
+        options = self.opt
+        threshold = options.final_max_reproj_error_sigmas * self._error_sigma(model)
+        if 0 < threshold < options.max_reproj_error:
+            self.log.info(f"[sfm] final rounds filter at {threshold:.2f} px ({options.final_max_reproj_error_sigmas:g} "
+                          "× the reprojection errors' σ)")
+            self.opt = replace(options, max_reproj_error=threshold)
+        try:
+            for _ in range(2):
+                self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
+                self._retriangulate(model)
+            self._final_bundle_adjustment(model, fixed)
+        finally:
+            self.opt = options
 
     def _final_bundle_adjustment(self, model: Model, fixed: set[int]) -> None:
         """Global BA at the final loss and tolerance, with the principal point free (if asked) for the
@@ -646,22 +659,28 @@ class IncrementalMapper:
 
     def _final_loss_scale(self, model: Model) -> float:
         """The final BA's Cauchy scale (px): ``ba_loss_scale``, or ``ba_loss_scale_sigmas`` times the
-        robust σ of the model's reprojection errors (their median over that of a 2-D Gaussian's error
-        norm, 1.1774 σ) where that is larger. Below the noise, the loss weighs good observations down
+        robust σ of the model's reprojection errors (``_error_sigma``) where that is larger. Below the noise, the loss weighs good observations down
         as if they were outliers: the poses come out less accurate, and as most residuals lie where
         the loss is concave, the BA converges slowly."""
-        point_ids = list(model.points)
-        if not point_ids or not self.opt.ba_loss_scale_sigmas:
+        if not model.points or not self.opt.ba_loss_scale_sigmas:
             return self.opt.ba_loss_scale
-        rows, owner = self.tracks.active_rows(point_ids, model.active)
-        X = model.xyz(point_ids)[owner]
-        errors, _ = self._obs_errors(model, X, self.tracks.flat[rows], self._pose_table(model))
-        sigma = float(np.median(errors)) / GAUSSIAN_MEDIAN_ERROR
+        sigma = self._error_sigma(model)
         scale = max(self.opt.ba_loss_scale, self.opt.ba_loss_scale_sigmas * sigma)
         if scale > self.opt.ba_loss_scale:
             self.log.info(f"[sfm] final BA loss scale {scale:.2f} px ({self.opt.ba_loss_scale_sigmas:g} × the "
                           f"reprojection errors' σ of {sigma:.2f} px)")
         return scale
+
+    def _error_sigma(self, model: Model) -> float:
+        """The robust σ (px) of the model's reprojection errors: their median over that of a 2-D
+        Gaussian's error norm (1.1774 σ); 0 without points."""
+        point_ids = list(model.points)
+        if not point_ids:
+            return 0.0
+        rows, owner = self.tracks.active_rows(point_ids, model.active)
+        X = model.xyz(point_ids)[owner]
+        errors, _ = self._obs_errors(model, X, self.tracks.flat[rows], self._pose_table(model))
+        return float(np.median(errors)) / GAUSSIAN_MEDIAN_ERROR
 
     def _final_maps(self, model: Model, fixed: set[int], loss_scale: float) -> list[np.ndarray]:
         """The final BA's free intrinsics: ``final_maps``, but a principal-point coordinate whose
