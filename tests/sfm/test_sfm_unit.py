@@ -520,6 +520,37 @@ def test_global_positions_from_exact_bearings_up_to_similarity():
     assert np.median(angles) < 0.1
 
 
+def test_final_rounds_filter_observations_beyond_five_sigma():
+    """Keypoints 2.5 px off their point (under the 4 px threshold, 8 σ of 0.3 px noise): the final
+    rounds drop them (``sfm.final_max_reproj_error_sigmas``); with the option off most stay."""
+    from recon.synthetic.tracks import sequence_input
+
+    data, R, t = sequence_input(30, noise=0.3)
+    rng = np.random.default_rng(1)
+    moved = []
+    for i, kp in enumerate(data.keypoints):
+        k = rng.choice(len(kp), len(kp) // 30, replace=False)
+        angle = rng.uniform(0, 2 * np.pi, len(k))
+        kp[k] += 2.5 * np.c_[np.cos(angle), np.sin(angle)]
+        moved.append(k)
+
+    def active_share(options):
+        mapper = IncrementalMapper(data, options)
+        model = mapper.run().models[0]
+        assert len(model.R) == 30
+        tracks = mapper.tracks
+        rows, _ = tracks.active_rows(list(model.points), model.active)
+        active = {(int(i), int(k)) for i, k in tracks.flat[rows]}
+        share = np.mean([(i, int(k)) in active for i, ks in enumerate(moved) for k in ks])
+        metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, {i: (R[i], t[i]) for i in range(30)})
+        return share, metrics["rot_err_deg_median"]
+
+    share, rotation_error = active_share(SfmOptions())
+    share_off, _ = active_share(SfmOptions(final_max_reproj_error_sigmas=0))
+    assert share < 0.05 and share_off > 0.5, (share, share_off)
+    assert rotation_error < 0.1
+
+
 def test_global_mapper_on_a_synthetic_sequence():
     from recon.sfm.global_mapper import GlobalMapper
     from recon.synthetic.tracks import sequence_input
