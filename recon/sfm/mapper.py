@@ -623,10 +623,11 @@ class IncrementalMapper:
         under Gaussian noise no good observation lies beyond it, and what does (a wrong match that
         reprojects within a few pixels, a keypoint off its point) pulls the poses."""
         options = self.opt
-        threshold = options.final_max_reproj_error_sigmas * self._error_sigma(model)
+        sigmas = options.final_max_reproj_error_sigmas
+        threshold = sigmas * self._error_sigma(model) if sigmas else 0.0
         if 0 < threshold < options.max_reproj_error:
-            self.log.info(f"[sfm] final rounds filter at {threshold:.2f} px ({options.final_max_reproj_error_sigmas:g} "
-                          "× the reprojection errors' σ)")
+            self.log.info(f"[sfm] final rounds filter at {threshold:.2f} px ({sigmas:g} × the reprojection "
+                          "errors' σ)")
             self.opt = replace(options, max_reproj_error=threshold)
         try:
             for _ in range(2):
@@ -659,9 +660,9 @@ class IncrementalMapper:
 
     def _final_loss_scale(self, model: Model) -> float:
         """The final BA's Cauchy scale (px): ``ba_loss_scale``, or ``ba_loss_scale_sigmas`` times the
-        robust σ of the model's reprojection errors (``_error_sigma``) where that is larger. Below the noise, the loss weighs good observations down
-        as if they were outliers: the poses come out less accurate, and as most residuals lie where
-        the loss is concave, the BA converges slowly."""
+        robust σ of the model's reprojection errors (``_error_sigma``) where that is larger. Below the
+        noise, the loss weighs good observations down as if they were outliers: the poses come out less
+        accurate, and as most residuals lie where the loss is concave, the BA converges slowly."""
         if not model.points or not self.opt.ba_loss_scale_sigmas:
             return self.opt.ba_loss_scale
         sigma = self._error_sigma(model)
