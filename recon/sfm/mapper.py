@@ -663,7 +663,7 @@ class IncrementalMapper:
         robust σ of the model's reprojection errors (``_error_sigma``) where that is larger. Below the
         noise, the loss weighs good observations down as if they were outliers: the poses come out less
         accurate, and as most residuals lie where the loss is concave, the BA converges slowly."""
-        if not model.points or not self.opt.ba_loss_scale_sigmas:
+        if not self.opt.ba_loss_scale_sigmas:
             return self.opt.ba_loss_scale
         sigma = self._error_sigma(model)
         scale = max(self.opt.ba_loss_scale, self.opt.ba_loss_scale_sigmas * sigma)
