@@ -2,7 +2,7 @@
 
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
     python bench/scale.py --sequence N [--cluster-size C]   (cluster-split SfM only; default 200, 50)
-    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial] [--sides S1,S2] [--repeat K]   (mapping time by N)
+    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial|courtyard] [--sides S1,S2] [--repeat K]   (mapping time by N)
     python bench/scale.py --end-to-end N [--scene-dir DIR]   (rendered aerial survey: features → sparse)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
@@ -10,8 +10,9 @@ executor and worker count, and the speed-up over one local worker; then the clus
 against the unsplit mapper on a synthetic N-image street sequence (``recon/synthetic/tracks.py``):
 wall time, images registered and pose accuracy against the true cameras.
 
-``--mapping``: a synthetic scene at each N (``recon/synthetic/tracks.py``: the street sequence, or
-an aerial survey grid), written to a COLMAP database; our incremental and global mappers, pycolmap's
+``--mapping``: a synthetic scene at each N (``recon/synthetic/tracks.py``: the street sequence, an
+aerial survey grid, or a walk round a courtyard of alike façades and bays, whose repeated structure
+verifies wrong pairs), written to a COLMAP database; our incremental and global mappers, pycolmap's
 incremental mapper and pycolmap's global mapper (GLOMAP) each read it in a fresh process. Prints per
 N and side the mapping wall time (database read included, imports not) and CPU time (all the
 process's threads; steadier than wall time where the machine is shared), the process's peak RSS,
@@ -109,12 +110,19 @@ def write_synthetic_database(scene: str, n_images: int, path: Path):
 
     from recon.camera.projection import from_unified
     from recon.io.database import Database
-    from recon.synthetic.tracks import HEIGHT, WIDTH, aerial_input, sequence_input
+    from recon.synthetic.tracks import (
+        HEIGHT,
+        WIDTH,
+        aerial_input,
+        courtyard_input,
+        sequence_input,
+    )
 
-    data, R, t = (aerial_input if scene == "aerial" else sequence_input)(n_images)
+    data, R, t = {"aerial": aerial_input, "courtyard": courtyard_input, "sequence": sequence_input}[scene](n_images)
     with Database(path) as db:
         camera = db.add_camera(data.camera_models[0], WIDTH, HEIGHT,
-                               from_unified(data.camera_models[0], data.camera_unified[0]), prior_focal_length=False)
+                               from_unified(data.camera_models[0], data.camera_unified[0]),
+                               prior_focal_length=scene == "courtyard")  # its prior is an EXIF one
         ids = [db.add_image(f"{i:04d}.png", camera) for i in range(n_images)]
         for image_id, kp in zip(ids, data.keypoints):
             shapes = np.tile([1.0, 0.0, 0.0, 1.0], (len(kp), 1))
@@ -124,7 +132,10 @@ def write_synthetic_database(scene: str, n_images: int, path: Path):
             # the fundamental matrix a verification would store (GLOMAP's view graph starts from it)
             x1, x2 = data.keypoints[i][g.inliers[:, 0]], data.keypoints[j][g.inliers[:, 1]]
             cv2.setRNGSeed(i * 100003 + j)
-            F, _ = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, 2.0, 0.9999)
+            try:
+                F, _ = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, 2.0, 0.9999)
+            except cv2.error:  # a degenerate sample everywhere (a pair that sees one wall's plane)
+                F = None
             if F is not None and F.shape == (3, 3):
                 g = replace(g, F=F)
             db.write_two_view_geometry(ids[i], ids[j], g)
@@ -277,6 +288,9 @@ def main() -> int:
         repeat = int(sys.argv[sys.argv.index("--repeat") + 1]) if "--repeat" in sys.argv else 1
         if set(sides) - set(SIDES):
             print(f"--sides: each of {', '.join(SIDES)}", file=sys.stderr)
+            return 2
+        if scene not in ("sequence", "aerial", "courtyard"):
+            print("--scene: sequence, aerial or courtyard", file=sys.stderr)
             return 2
         mapping_scale([int(n) for n in sizes.split(",")], scene, sides, repeat)
         return 0

@@ -7,7 +7,10 @@ to ``window`` apart are matched on their common points, with a share of wrong ma
 returns the mapper's input with the usual untrusted focal prior (1.2 × 640), and the true poses
 (``cam_from_world``). Used to test and benchmark the cluster-split SfM, where rendering 200 views would
 be slow and the images add nothing. ``aerial_input(n)`` is a drone survey over terrain with
-buildings, the grid-shaped view graph (many loops) that a sequence lacks.
+buildings, the grid-shaped view graph (many loops) that a sequence lacks. ``courtyard_input(n)`` is a
+walk round a courtyard whose opposite façades and whose bays are alike, matched as a descriptor
+matcher and a verification would: the repeated structure gives pairs whose verified matches are
+wrong but consistent.
 """
 
 from __future__ import annotations
@@ -89,6 +92,21 @@ def aerial_input(n_images: int = 200, altitude: float = 40.0, spacing: float = 8
 def _observe(X: np.ndarray, Rs, ts, candidates, noise: float, outliers: float, rng) -> SfmInput:
     """Keypoints of the points X in each camera (SIMPLE_RADIAL, Gaussian noise) and the matches of the
     candidate pairs sharing 30 points, with a share of wrong ones."""
+    keypoints, seen = _keypoints(X, Rs, ts, noise, rng)
+    geoms = {}
+    for i, j in candidates:
+        common = sorted(set(seen[i]) & set(seen[j]))
+        if len(common) < 30:
+            continue
+        pairs = np.array([[seen[i][p], seen[j][p]] for p in common])
+        geoms[(i, j)] = TwoViewGeometry(3, _with_wrong(pairs, keypoints[i], keypoints[j], outliers, rng))
+    prior = np.array([1.2 * WIDTH, 1.2 * WIDTH, WIDTH / 2, HEIGHT / 2, 0, 0, 0, 0], float)
+    return SfmInput(keypoints, np.zeros(len(Rs), int), [2], prior[None], geoms)
+
+
+def _keypoints(X: np.ndarray, Rs, ts, noise: float, rng) -> tuple[list[np.ndarray], list[dict]]:
+    """Per camera: the pixels (SIMPLE_RADIAL, k = −0.02, Gaussian noise) of the points it sees, and
+    point index → keypoint index."""
     k1 = -0.02
     keypoints, seen = [], []
     for R, t in zip(Rs, ts):
@@ -101,16 +119,111 @@ def _observe(X: np.ndarray, Rs, ts, candidates, noise: float, outliers: float, r
         ids = np.nonzero(vis)[0]
         keypoints.append(pix[ids] + rng.normal(0, noise, (len(ids), 2)))
         seen.append({int(p): k for k, p in enumerate(ids)})
+    return keypoints, seen
+
+
+def _with_wrong(pairs: np.ndarray, kp_i: np.ndarray, kp_j: np.ndarray, share: float, rng) -> np.ndarray:
+    """The matches with ``share`` as many random keypoint pairs appended, as uint32."""
+    n_bad = int(share * len(pairs))
+    if n_bad:
+        bad = np.stack([rng.integers(0, len(kp_i), n_bad), rng.integers(0, len(kp_j), n_bad)], 1)
+        pairs = np.concatenate([pairs, bad])
+    return pairs.astype(np.uint32)
+
+
+def courtyard_input(n_images: int = 60, half_side: float = 15.0, bays: int = 4, bay_points: int = 250,
+                    repeated_share: float = 0.5, unique_share: float = 2.0, ground_points: int = 3000,
+                    radius: float = 6.0, max_view_change_deg: float = 40.0, focal_prior: float = 1.02 * FOCAL,
+                    noise: float = 0.5, outliers: float = 0.05, seed: int = 0):
+    """A courtyard ``2 half_side`` metres square whose opposite walls (12 m high) are the same façade
+    of ``bays`` alike bays: a bay holds each of the façade's ``bay_points`` points with probability
+    ``repeated_share`` (within 0.3 m of the wall plane), and ``unique_share`` as many points of its own;
+    the floor is paved with unique points. n cameras on a circle of ``radius`` metres around a point
+    2 m and 1.5 m off the centre, 1.6 m up, looking outward and 10° up.
+    Every pair is matched as descriptors would be — a point of the façade matches the point at the
+    same place of any bay of either wall showing that façade, where each image sees one such point (the
+    ratio test) and the two views of it differ by less than ``max_view_change_deg`` relative to its
+    wall — and verified as RANSAC would: of the matches' rigid explanations (the true one, or the
+    façade turned to the opposite wall and shifted by whole bays) the largest is kept if it has 30
+    matches, plus a share of wrong ones. Pairs that see alike bays are verified with a wrong but
+    consistent geometry, as in real courtyards. The focal prior is an EXIF one, 2 % off (the other
+    scenes' 28 % off prior makes this ring of views a self-calibration problem instead: README).
+    Same output as ``sequence_input``."""
+    rng = np.random.default_rng(seed)
+    bay = 2 * half_side / bays
+    motifs = [np.c_[rng.uniform(0, bay, bay_points), rng.uniform(0.5, 12.0, bay_points),
+                    rng.uniform(0, 0.3, bay_points)] for _ in range(2)]
+    n_unique = int(unique_share * bay_points)
+    frames = np.zeros((5, 3, 3))  # per wall (and the floor, last): rows along, up, outward normal
+    X, desc, wall_of, bay_of = [], [], [], []
+    next_id = 2 * bay_points
+    for w in range(4):  # wall w: the outward normal turned by 90° w from +x; bays counter-clockwise
+        angle = np.pi / 2 * w
+        normal = np.array([np.cos(angle), np.sin(angle), 0.0])
+        along = np.array([-np.sin(angle), np.cos(angle), 0.0])
+        frames[w] = np.stack([along, [0, 0, 1.0], normal])
+        corner = half_side * normal - half_side * along
+        for b in range(bays):
+            present = np.flatnonzero(rng.random(bay_points) < repeated_share)
+            unique = np.c_[rng.uniform(0, bay, n_unique), rng.uniform(0.5, 12.0, n_unique), rng.uniform(0, 0.3, n_unique)]
+            local = np.r_[motifs[w % 2][present], unique]
+            X.append(corner + (b * bay + local[:, :1]) * along + local[:, 1:2] * [0, 0, 1.0] + local[:, 2:3] * normal)
+            desc.append(np.r_[(w % 2) * bay_points + present, next_id + np.arange(n_unique)])
+            next_id += n_unique
+            wall_of.append(np.full(len(local), w))
+            bay_of.append(np.full(len(local), b))
+    frames[4] = np.eye(3)
+    floor = np.c_[rng.uniform(-half_side, half_side, (ground_points, 2)), np.zeros(ground_points)]
+    X = np.concatenate(X + [floor])
+    desc = np.concatenate(desc + [next_id + np.arange(ground_points)])
+    wall_of = np.concatenate(wall_of + [np.full(ground_points, 4)])
+    bay_of = np.concatenate(bay_of + [np.zeros(ground_points, np.int64)])
+    Rs, ts, centres = [], [], []
+    for k in range(n_images):
+        heading = 2 * np.pi * k / n_images
+        out = np.array([np.cos(heading), np.sin(heading), 0.0])
+        z = np.cos(np.radians(10)) * out + np.sin(np.radians(10)) * np.array([0, 0, 1.0])
+        x = np.cross(z, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        centres.append(np.array([2.0, 1.5, 1.6]) + radius * out)
+        Rs.append(R)
+        ts.append(-R @ centres[-1])
+    keypoints, seen = _keypoints(X, Rs, ts, noise, rng)
     geoms = {}
-    for i, j in candidates:
-        common = sorted(set(seen[i]) & set(seen[j]))
-        if len(common) < 30:
-            continue
-        pairs = np.array([[seen[i][p], seen[j][p]] for p in common])
-        n_bad = int(outliers * len(pairs))
-        if n_bad:
-            bad = np.stack([rng.integers(0, len(keypoints[i]), n_bad), rng.integers(0, len(keypoints[j]), n_bad)], 1)
-            pairs = np.concatenate([pairs, bad])
-        geoms[(i, j)] = TwoViewGeometry(3, pairs.astype(np.uint32))
-    prior = np.array([1.2 * WIDTH, 1.2 * WIDTH, WIDTH / 2, HEIGHT / 2, 0, 0, 0, 0], float)
-    return SfmInput(keypoints, np.zeros(len(Rs), int), [2], prior[None], geoms)
+    scene = (X, desc, wall_of, bay_of, frames, np.cos(np.radians(max_view_change_deg)))
+    for i in range(n_images):
+        for j in range(i + 1, n_images):
+            pairs, labels = _descriptor_matches(seen[i], seen[j], centres[i], centres[j], *scene)
+            if not len(pairs):
+                continue
+            kinds, counts = np.unique(labels, axis=0, return_counts=True)
+            if counts.max() < 30:
+                continue
+            pairs = pairs[(labels == kinds[np.argmax(counts)]).all(1)]
+            geoms[(i, j)] = TwoViewGeometry(3, _with_wrong(pairs, keypoints[i], keypoints[j], outliers, rng))
+    prior = np.array([focal_prior, focal_prior, WIDTH / 2, HEIGHT / 2, 0, 0, 0, 0], float)
+    return SfmInput(keypoints, np.zeros(n_images, int), [2], prior[None], geoms), Rs, ts
+
+
+def _descriptor_matches(seen_i: dict, seen_j: dict, centre_i, centre_j, X, desc, wall_of, bay_of, frames,
+                        min_cos):
+    """Keypoint pairs (m, 2) of points with the same descriptor that each image sees once and from
+    directions (in the points' wall frames) within ``arccos(min_cos)``, and each match's explanation
+    (m, 3): (-1, 0, 0) for the same point, else (walls turned, bays shifted, wall in image i)."""
+    pi, pj = np.fromiter(seen_i, np.int64), np.fromiter(seen_j, np.int64)
+    di, dj = desc[pi], desc[pj]
+    ui, ci = np.unique(di, return_counts=True)
+    uj, cj = np.unique(dj, return_counts=True)
+    once = np.intersect1d(ui[ci == 1], uj[cj == 1])
+    a = pi[np.isin(di, once)][np.argsort(di[np.isin(di, once)])]
+    b = pj[np.isin(dj, once)][np.argsort(dj[np.isin(dj, once)])]
+    ray_a = np.einsum("nij,nj->ni", frames[wall_of[a]], X[a] - centre_i)
+    ray_b = np.einsum("nij,nj->ni", frames[wall_of[b]], X[b] - centre_j)
+    cos = (ray_a * ray_b).sum(1) / np.linalg.norm(ray_a, axis=1) / np.linalg.norm(ray_b, axis=1)
+    a, b = a[cos > min_cos], b[cos > min_cos]
+    same = a == b
+    labels = np.stack([np.where(same, -1, (wall_of[b] - wall_of[a]) % 4), np.where(same, 0, bay_of[b] - bay_of[a]),
+                       np.where(same, 0, wall_of[a])], 1)
+    pairs = np.stack([[seen_i[int(p)] for p in a], [seen_j[int(p)] for p in b]], 1).reshape(-1, 2)
+    return pairs, labels

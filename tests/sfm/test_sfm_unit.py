@@ -563,6 +563,32 @@ def test_global_mapper_on_a_synthetic_sequence():
     assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
 
 
+def test_global_mapper_holds_on_repeated_facades():
+    """A courtyard of alike façades, where a third of the verified pairs are wrong but consistent (GLOMAP
+    on the same matches: AUC@5 40, median rotation error 70°): every image in one model, accurate."""
+    from recon.geometry import skew
+    from recon.sfm.global_mapper import GlobalMapper
+    from recon.synthetic.tracks import FOCAL, HEIGHT, WIDTH, courtyard_input
+
+    data, R, t = courtyard_input(60)
+    Kinv = np.linalg.inv(np.array([[FOCAL, 0, WIDTH / 2], [0, FOCAL, HEIGHT / 2], [0, 0, 1]]))
+    wrong = 0
+    for (i, j), g in data.geometries.items():
+        rel = R[j] @ R[i].T
+        F = Kinv.T @ skew(t[j] - rel @ t[i]) @ rel @ Kinv
+        x1 = np.c_[data.keypoints[i][g.inliers[:, 0]], np.ones(len(g.inliers))]
+        x2 = np.c_[data.keypoints[j][g.inliers[:, 1]], np.ones(len(g.inliers))]
+        lines = x1 @ F.T
+        distance = np.abs((lines * x2).sum(1)) / np.linalg.norm(lines[:, :2], axis=1)
+        wrong += np.mean(distance < 3) < 0.5
+    assert wrong > 0.25 * len(data.geometries), wrong
+    result = GlobalMapper(data, SfmOptions(mapper="global")).run()
+    model = result.models[0]
+    assert len(result.models) == 1 and len(model.R) == 60 and not result.unregistered
+    metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, {i: (R[i], t[i]) for i in range(60)})
+    assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
+
+
 def test_initial_pair_along_a_sequence_is_wider_than_neighbours():
     """Along a sequence the pairs with most inliers are all neighbours 0.5 m apart (about 3° of
     triangulation angle): the best-connected images' wider pairs must be candidates too."""
