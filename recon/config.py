@@ -159,6 +159,8 @@ class SfmOptions:
     max_principal_point_correlation: float = option(
         0.99, "... but not a coordinate whose multiple correlation with the other intrinsics is above this",
         min=0, max=1)
+    max_principal_point_deviation: float = option(0.01, "... nor one whose standard deviation is above this × the "
+                                                  "image size", min=0)
     max_principal_point_shift: float = option(0.05, "... and keep it only if it moved less than this × the image size",
                                               min=0)
     fix_intrinsics: bool = option(False, "keep the intrinsics fixed in bundle adjustment")

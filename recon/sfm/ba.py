@@ -263,12 +263,11 @@ def _kernel_threads(n_observations: int):
         set_num_threads(previous)
 
 
-def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
-    """For each camera of ``cameras``, the multiple correlation of each of its free intrinsics
-    (``p.param_maps[c]``'s columns) with its other free intrinsics, in the covariance of the whole
-    problem's estimate linearised at the current values (the camera's block of the inverse reduced
-    system): near 1 where another parameter explains it as well — a principal point against the focal
-    length in a survey looking down at one tilt — so the data does not fix it."""
+def intrinsics_covariance(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
+    """For each camera of ``cameras``, the covariance of its free intrinsics (``p.param_maps[c]``'s
+    columns) in the whole problem's estimate linearised at the current values: the camera's block of
+    the inverse reduced system, per unit variance of the (loss-weighted) pixel residuals — times σ²
+    (px²) it is the estimate's. None for a camera where the system cannot be factorised."""
     with _kernel_threads(len(p.obs_image)):
         lay = _layout(p)
         buf = _Buffers.of(lay)
@@ -281,17 +280,33 @@ def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int])
                 break
             except np.linalg.LinAlgError:
                 continue
-    if factor is None:  # no covariance to judge by: nothing looks explained by the rest
-        return {c: np.zeros(lay.intr_k[c]) for c in cameras}
     out = {}
     for c in cameras:
         cols = lay.intr_col[c] + np.arange(lay.intr_k[c])
+        if factor is None:
+            out[c] = None
+            continue
         unit = np.zeros((lay.n_c, len(cols)))
         unit[cols, np.arange(len(cols))] = 1.0
-        cov = cho_solve(factor, unit)[cols]
-        r2 = 1.0 - 1.0 / (np.diag(cov) * np.diag(np.linalg.inv(cov)))
-        out[c] = np.sqrt(np.clip(r2, 0.0, 1.0))
+        out[c] = cho_solve(factor, unit)[cols]
     return out
+
+
+def multiple_correlation(cov: np.ndarray) -> np.ndarray:
+    """Per parameter of a covariance matrix, its multiple correlation with the others: near 1 where
+    the others explain it as well."""
+    r2 = 1.0 - 1.0 / (np.diag(cov) * np.diag(np.linalg.inv(cov)))
+    return np.sqrt(np.clip(r2, 0.0, 1.0))
+
+
+def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
+    """For each camera of ``cameras``, the multiple correlation of each of its free intrinsics with its
+    other free intrinsics in ``intrinsics_covariance``: near 1 where another parameter explains it as
+    well — a principal point against the focal length in a survey looking down at one tilt — so the
+    data does not fix it (zeros where there is no covariance to judge by)."""
+    covariance = intrinsics_covariance(p, options, cameras)
+    return {c: np.zeros(p.param_maps[c].shape[1]) if cov is None else multiple_correlation(cov)
+            for c, cov in covariance.items()}
 
 
 def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:

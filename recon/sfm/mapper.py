@@ -28,7 +28,8 @@ from recon.io.database import TwoViewConfig
 from recon.sfm.ba import (
     BAOptions,
     BAProblem,
-    intrinsics_correlation,
+    intrinsics_covariance,
+    multiple_correlation,
     observation_errors,
     solve,
 )
@@ -684,31 +685,41 @@ class IncrementalMapper:
         return float(np.median(errors)) / GAUSSIAN_MEDIAN_ERROR
 
     def _final_maps(self, model: Model, fixed: set[int], loss_scale: float) -> list[np.ndarray]:
-        """The final BA's free intrinsics: ``final_maps``, but a principal-point coordinate whose
-        multiple correlation with the camera's other intrinsics exceeds ``max_principal_point_correlation``
-        (``recon.sfm.ba.intrinsics_correlation``, under the final BA's ``loss_scale``) stays fixed.
+        """The final BA's free intrinsics: ``final_maps``, but a principal-point coordinate stays fixed
+        where the data does not determine it, in the covariance of the final BA's estimate
+        (``recon.sfm.ba.intrinsics_covariance``, under its ``loss_scale``): where its multiple correlation
+        with the camera's other intrinsics exceeds ``max_principal_point_correlation``, or its standard
+        deviation (times the errors' σ) exceeds ``max_principal_point_deviation`` × the image size.
         Looking down at a survey from one tilt, the principal point's coordinate along the tilt and the
         focal length fit the images almost equally well (correlation 0.9999; on the real sets 0.45 at
-        most, around a ring at one height 0.98): freed, it drifts."""
+        most, around a ring at one height 0.98); a few views of one wall leave the coordinate across it
+        to the tilt of every camera (4 % of the image size; the real sets: 0.3 % at most). Freed, it
+        drifts."""
         if not {"cx", "cy"} <= self.final_free:
             return self.final_maps
         cameras = sorted(set(self.data.image_camera[list(model.R)].tolist()))
         built = self._problem(model, None, fixed, self.final_maps)
         if built is None:
             return self.final_maps
-        correlation = intrinsics_correlation(built[0], BAOptions(loss_scale), cameras)
+        covariance = intrinsics_covariance(built[0], BAOptions(loss_scale), cameras)
+        sigma = self._error_sigma(model)
         maps, held = list(self.final_maps), []
         for c in cameras:
+            if covariance[c] is None:
+                continue
             model_id = self.data.camera_models[c]
             names = [n for n in CAMERA_MODELS[MODEL_NAMES[model_id]][1] if n in self.final_free]
-            weak = {n: r for n, r in zip(names, correlation[c]) if n in ("cx", "cy")
-                    and r > self.opt.max_principal_point_correlation}
+            correlation = multiple_correlation(covariance[c])
+            deviation = sigma * np.sqrt(np.diag(covariance[c])) / (2 * self.data.camera_unified[c, 2:4].max())
+            weak = {n: f"correlation {r:.4f}, deviation {100 * d:.2f} %"
+                    for n, r, d in zip(names, correlation, deviation) if n in ("cx", "cy")
+                    and (r > self.opt.max_principal_point_correlation or d > self.opt.max_principal_point_deviation)}
             if weak:
                 maps[c] = param_map(model_id, self.final_free - set(weak))
-                held.append(", ".join(f"{n} of camera {c + 1} ({r:.4f})" for n, r in sorted(weak.items())))
+                held.append(", ".join(f"{n} of camera {c + 1} ({why})" for n, why in sorted(weak.items())))
         if held:
             listed = ", ".join(held) if len(held) <= 3 else f"{len(held)} cameras, e.g. {held[0]}"
-            self.log.info(f"[sfm] principal point kept fixed where the other intrinsics explain it: {listed}")
+            self.log.info(f"[sfm] principal point kept fixed where the data does not determine it: {listed}")
         return maps
 
     def _local_window(self, model: Model, image: int) -> set[int]:

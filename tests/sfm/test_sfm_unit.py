@@ -18,6 +18,8 @@ from recon.sfm.ba import (
     _linear_system,
     _reduced_system,
     intrinsics_correlation,
+    intrinsics_covariance,
+    multiple_correlation,
     solve,
 )
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput
@@ -294,6 +296,26 @@ def test_principal_point_held_where_the_focal_length_explains_it():
                      oi, op, xy, np.zeros(len(R), int), var)
     correlation = intrinsics_correlation(ring, BAOptions(0.3), [0])[0]  # f, cx, cy, k
     assert np.all(correlation[1:3] < SfmOptions().max_principal_point_correlation)
+
+
+def test_principal_point_deviation_flags_views_of_one_wall():
+    """Ten views of one wall from a sideways track: the principal point is explained by the cameras'
+    tilts, not by the other intrinsics (correlation far below 0.99), and its standard deviation is far
+    above 1 % of the image size, so the final BA holds it (``max_principal_point_deviation``)."""
+    rng = np.random.default_rng(0)
+    X = np.c_[rng.uniform(-6, 9, 3000), rng.uniform(-4, 4, 3000), 10 + rng.uniform(0, 0.3, 3000)]
+    R = np.repeat(np.eye(3)[None], 10, axis=0)
+    t = np.array([[-0.3 * i, 0.0, 0.0] for i in range(10)])
+    unified = to_unified(2, [600.0, 320, 240, -0.02])
+    oi, op, xy = observe(X, R, t, unified)
+    var = np.ones(len(R), bool)
+    var[0] = False
+    wall = BAProblem(R.copy(), t.copy(), X.copy(), unified[None].copy(), [param_map(2, {"f", "cx", "cy", "k"})],
+                     oi, op, xy, np.zeros(len(R), int), var)
+    cov = intrinsics_covariance(wall, BAOptions(1.0), [0])[0]  # f, cx, cy, k
+    deviation = 0.5 * np.sqrt(np.diag(cov)) / 640  # the noise's σ, over the image size
+    assert np.all(multiple_correlation(cov)[1:3] < SfmOptions().max_principal_point_correlation)
+    assert np.all(deviation[1:3] > 10 * SfmOptions().max_principal_point_deviation), deviation
 
 
 def _synthetic_input(seed=0, noise=0.3):
