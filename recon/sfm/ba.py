@@ -294,19 +294,10 @@ def intrinsics_covariance(p: BAProblem, options: BAOptions, cameras: list[int]) 
 
 def multiple_correlation(cov: np.ndarray) -> np.ndarray:
     """Per parameter of a covariance matrix, its multiple correlation with the others: near 1 where
-    the others explain it as well."""
+    another explains it as well (a principal point against the focal length in a survey looking down
+    at one tilt), so the data does not fix it."""
     r2 = 1.0 - 1.0 / (np.diag(cov) * np.diag(np.linalg.inv(cov)))
     return np.sqrt(np.clip(r2, 0.0, 1.0))
-
-
-def intrinsics_correlation(p: BAProblem, options: BAOptions, cameras: list[int]) -> dict[int, np.ndarray]:
-    """For each camera of ``cameras``, the multiple correlation of each of its free intrinsics with its
-    other free intrinsics in ``intrinsics_covariance``: near 1 where another parameter explains it as
-    well — a principal point against the focal length in a survey looking down at one tilt — so the
-    data does not fix it (zeros where there is no covariance to judge by)."""
-    covariance = intrinsics_covariance(p, options, cameras)
-    return {c: np.zeros(p.param_maps[c].shape[1]) if cov is None else multiple_correlation(cov)
-            for c, cov in covariance.items()}
 
 
 def solve(p: BAProblem, options: BAOptions | None = None) -> BAReport:

@@ -17,7 +17,6 @@ from recon.sfm.ba import (
     _layout,
     _linear_system,
     _reduced_system,
-    intrinsics_correlation,
     intrinsics_covariance,
     multiple_correlation,
     solve,
@@ -294,7 +293,7 @@ def test_principal_point_held_where_the_focal_length_explains_it():
     var[0] = False
     ring = BAProblem(R.copy(), t.copy(), X.copy(), unified[None].copy(), [param_map(2, {"f", "cx", "cy", "k"})],
                      oi, op, xy, np.zeros(len(R), int), var)
-    correlation = intrinsics_correlation(ring, BAOptions(0.3), [0])[0]  # f, cx, cy, k
+    correlation = multiple_correlation(intrinsics_covariance(ring, BAOptions(0.3), [0])[0])  # f, cx, cy, k
     assert np.all(correlation[1:3] < SfmOptions().max_principal_point_correlation)
 
 
