@@ -644,8 +644,9 @@ class IncrementalMapper:
         stays within ``max_principal_point_shift`` of the image size — else the BA is redone with it
         fixed. (The temple's true principal point is 3 % off centre and found; a drift far beyond what
         real cameras have means it was not observable.)"""
-        scale = self._final_loss_scale(model)
-        maps = self._final_maps(model, fixed, scale)
+        sigma = self._error_sigma(model)
+        scale = self._final_loss_scale(sigma)
+        maps = self._final_maps(model, fixed, scale, sigma)
         before = (model.unified.copy(), dict(model.R), dict(model.t), dict(model.points),
                   {p: a.copy() for p, a in model.active.items()})
         self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, final=True, maps=maps,
@@ -659,14 +660,14 @@ class IncrementalMapper:
         model.visibility = None
         self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed, last=True, loss_scale=scale)
 
-    def _final_loss_scale(self, model: Model) -> float:
-        """The final BA's Cauchy scale (px): ``ba_loss_scale``, or ``ba_loss_scale_sigmas`` times the
-        robust σ of the model's reprojection errors (``_error_sigma``) where that is larger. Below the
-        noise, the loss weighs good observations down as if they were outliers: the poses come out less
-        accurate, and as most residuals lie where the loss is concave, the BA converges slowly."""
+    def _final_loss_scale(self, sigma: float) -> float:
+        """The final BA's Cauchy scale (px): ``ba_loss_scale``, or ``ba_loss_scale_sigmas`` times
+        ``sigma``, the robust σ of the model's reprojection errors (``_error_sigma``), where that is
+        larger. Below the noise, the loss weighs good observations down as if they were outliers: the
+        poses come out less accurate, and as most residuals lie where the loss is concave, the BA
+        converges slowly."""
         if not self.opt.ba_loss_scale_sigmas:
             return self.opt.ba_loss_scale
-        sigma = self._error_sigma(model)
         scale = max(self.opt.ba_loss_scale, self.opt.ba_loss_scale_sigmas * sigma)
         if scale > self.opt.ba_loss_scale:
             self.log.info(f"[sfm] final BA loss scale {scale:.2f} px ({self.opt.ba_loss_scale_sigmas:g} × the "
@@ -684,12 +685,12 @@ class IncrementalMapper:
         errors, _ = self._obs_errors(model, X, self.tracks.flat[rows], self._pose_table(model))
         return float(np.median(errors)) / GAUSSIAN_MEDIAN_ERROR
 
-    def _final_maps(self, model: Model, fixed: set[int], loss_scale: float) -> list[np.ndarray]:
+    def _final_maps(self, model: Model, fixed: set[int], loss_scale: float, sigma: float) -> list[np.ndarray]:
         """The final BA's free intrinsics: ``final_maps``, but a principal-point coordinate stays fixed
         where the data does not determine it, in the covariance of the final BA's estimate
         (``recon.sfm.ba.intrinsics_covariance``, under its ``loss_scale``): where its multiple correlation
         with the camera's other intrinsics exceeds ``max_principal_point_correlation``, or its standard
-        deviation (times the errors' σ) exceeds ``max_principal_point_deviation`` × the image size.
+        deviation (times ``sigma``, the errors' σ) exceeds ``max_principal_point_deviation`` × the image size.
         Looking down at a survey from one tilt, the principal point's coordinate along the tilt and the
         focal length fit the images almost equally well (correlation 0.9999; on the real sets 0.45 at
         most, around a ring at one height 0.98); a few views of one wall leave the coordinate across it
@@ -702,7 +703,6 @@ class IncrementalMapper:
         if built is None:
             return self.final_maps
         covariance = intrinsics_covariance(built[0], BAOptions(loss_scale), cameras)
-        sigma = self._error_sigma(model)
         maps, held = list(self.final_maps), []
         for c in cameras:
             if covariance[c] is None:

@@ -165,7 +165,8 @@ def courtyard_input(n_images: int = 60, half_side: float = 15.0, bays: int = 4, 
         corner = half_side * normal - half_side * along
         for b in range(bays):
             present = np.flatnonzero(rng.random(bay_points) < repeated_share)
-            unique = np.c_[rng.uniform(0, bay, n_unique), rng.uniform(0.5, 12.0, n_unique), rng.uniform(0, 0.3, n_unique)]
+            unique = np.c_[rng.uniform(0, bay, n_unique), rng.uniform(0.5, 12.0, n_unique),
+                           rng.uniform(0, 0.3, n_unique)]
             local = np.r_[motifs[w % 2][present], unique]
             X.append(corner + (b * bay + local[:, :1]) * along + local[:, 1:2] * [0, 0, 1.0] + local[:, 2:3] * normal)
             desc.append(np.r_[(w % 2) * bay_points + present, next_id + np.arange(n_unique)])
@@ -216,8 +217,9 @@ def _descriptor_matches(seen_i: dict, seen_j: dict, centre_i, centre_j, X, desc,
     ui, ci = np.unique(di, return_counts=True)
     uj, cj = np.unique(dj, return_counts=True)
     once = np.intersect1d(ui[ci == 1], uj[cj == 1])
-    a = pi[np.isin(di, once)][np.argsort(di[np.isin(di, once)])]
-    b = pj[np.isin(dj, once)][np.argsort(dj[np.isin(dj, once)])]
+    in_i, in_j = np.isin(di, once), np.isin(dj, once)
+    a = pi[in_i][np.argsort(di[in_i])]
+    b = pj[in_j][np.argsort(dj[in_j])]
     ray_a = np.einsum("nij,nj->ni", frames[wall_of[a]], X[a] - centre_i)
     ray_b = np.einsum("nij,nj->ni", frames[wall_of[b]], X[b] - centre_j)
     cos = (ray_a * ray_b).sum(1) / np.linalg.norm(ray_a, axis=1) / np.linalg.norm(ray_b, axis=1)

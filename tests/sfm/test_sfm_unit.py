@@ -355,12 +355,13 @@ def test_final_loss_scale_follows_the_noise(noise):
     data, R, t = _synthetic_input(noise=noise)
     mapper = IncrementalMapper(data, SfmOptions())
     model = mapper.run().models[0]
-    scale = mapper._final_loss_scale(model)
+    sigma = mapper._error_sigma(model)
+    scale = mapper._final_loss_scale(sigma)
     if noise < 0.1:
         assert scale == SfmOptions().ba_loss_scale
     else:
         assert 0.8 * 2.4 * noise < scale < 1.05 * 2.4 * noise
-    assert IncrementalMapper(data, SfmOptions(ba_loss_scale_sigmas=0))._final_loss_scale(model) == 0.3
+    assert IncrementalMapper(data, SfmOptions(ba_loss_scale_sigmas=0))._final_loss_scale(sigma) == 0.3
 
 
 def test_disconnected_images_give_two_models():
