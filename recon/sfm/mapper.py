@@ -429,6 +429,16 @@ class IncrementalMapper:
             vis.retried_with[candidates] = counts[candidates]
         return self._triangulate(model, candidates)
 
+    def _triangulate_afresh(self, model: Model) -> None:
+        """Drop the model's points and triangulate every track again from the current poses. A point
+        triangulated from earlier poses (a global mapper's coarse ones) keeps the observations those
+        poses chose: the wrong point's, where a wrong pair (alike façades) joined two points' tracks,
+        and none of those that a bend of the poses put beyond the threshold."""
+        model.points.clear()
+        model.active.clear()
+        model.visibility = None
+        self._retriangulate(model)
+
     # --- bundle adjustment ----------------------------------------------------------------------
     def _problem(self, model: Model, variable: set[int] | None, fixed: set[int], maps: list[np.ndarray]):
         """The BA problem of the model's images (``variable``: only those and the points they see) with
@@ -592,9 +602,10 @@ class IncrementalMapper:
 
     def refine_merged(self, model: Model, final: bool = True) -> None:
         """A model assembled from refined poses (merged clusters) or estimated ones (the global
-        mapper): triangulate every track, one global BA, retriangulate, and (``final``) the final BA."""
+        mapper): every track triangulated afresh, one global BA, retriangulate, and (``final``) the
+        final BA."""
         fixed = {min(model.R)}
-        self._retriangulate(model)
+        self._triangulate_afresh(model)
         self._bundle_adjust(model, None, refine_intrinsics=True, fixed=fixed)
         self._retriangulate(model)
         if final:

@@ -611,6 +611,31 @@ def test_global_mapper_holds_on_repeated_facades():
     assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
 
 
+def test_refine_merged_triangulates_afresh():
+    """Points triangulated from bent poses (a global mapper's coarse ones) lose the observations the
+    bend put beyond the threshold; refined from the true poses, the model must be the one refined
+    from no points at all."""
+    from recon.synthetic.tracks import FOCAL, HEIGHT, WIDTH, courtyard_input
+
+    data, R, t = courtyard_input(30)
+    data.camera_unified[0, :5] = [FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2, -0.02]
+    mapper = IncrementalMapper(data, SfmOptions())
+
+    def observations(model):
+        return sum(int(a.sum()) for a in model.active.values())
+
+    bend = {i: Rotation.from_euler("y", 0.1 * i, degrees=True).as_matrix() for i in range(30)}
+    model = Model(data.camera_unified.copy(), R={i: bend[i] @ R[i] for i in range(30)}, t=dict(enumerate(t)))
+    mapper._retriangulate(model)
+    bent_observations = observations(model)
+    model.R = dict(enumerate(R))
+    mapper.refine_merged(model, final=False)
+    fresh = Model(data.camera_unified.copy(), R=dict(enumerate(R)), t=dict(enumerate(t)))
+    mapper.refine_merged(fresh, final=False)
+    assert bent_observations < observations(fresh) == observations(model)
+    assert all(np.allclose(model.R[i], fresh.R[i], atol=1e-9) for i in range(30))
+
+
 def test_initial_pair_along_a_sequence_is_wider_than_neighbours():
     """Along a sequence the pairs with most inliers are all neighbours 0.5 m apart (about 3° of
     triangulation angle): the best-connected images' wider pairs must be candidates too."""
