@@ -153,7 +153,10 @@ class LocalExecutor:
             if abort:
                 for process in list(getattr(self._pool, "_processes", {}).values()):  # no public API for it
                     process.terminate()
-            self._pool.shutdown(wait=not abort, cancel_futures=True)
+            # waits for the pool's manager thread even after killing the workers: left running, it
+            # closes its wakeup pipe while Python 3.11's exit handler writes to it (an "Exception
+            # ignored ... Bad file descriptor" traceback after the run's one-line error)
+            self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
             for key, value in (self._saved_env or {}).items():
                 if value is None:

@@ -235,6 +235,22 @@ def test_chunked_work_units_give_every_item_its_result():
     assert (chunk_size(120, 2), chunk_size(10, 2), chunk_size(10_000, 2)) == (7, 1, 16)
 
 
+def test_an_aborting_close_leaves_no_pool_thread_running():
+    """A failed run kills its workers; the pool's manager thread must have ended before the driver
+    exits, or it closes its wakeup pipe while Python 3.11's exit handler writes to it (a traceback
+    after the one-line error, about one exit in twenty)."""
+    import time
+
+    from recon.executor import LocalExecutor
+
+    executor = LocalExecutor(2)
+    units = executor.map_unordered(time.sleep, [0.0] * 4 + [30.0] * 4)
+    next(units)
+    manager = executor._pool._executor_manager_thread
+    executor.close(abort=True)
+    assert not manager.is_alive()
+
+
 def test_importing_the_pipeline_imports_no_stage_module():
     """The stage table names its modules; they load when their stage runs (a run up to the matches does
     not import SfM, dense or the report), and nothing imports in a cycle."""
