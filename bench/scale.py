@@ -273,6 +273,9 @@ def end_to_end(n_views: int, scene_dir: Path) -> None:
 
 
 def main() -> int:
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        return 0
     if sys.argv[1:2] == ["--end-to-end"]:
         n = int(sys.argv[2]) if len(sys.argv) > 2 and not sys.argv[2].startswith("--") else 400
         if "--scene-dir" in sys.argv:
