@@ -212,7 +212,7 @@ def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES, 
                     wall[side][n] = min(wall[side].get(n, np.inf), run["wall_s"])
                     cpu[side][n] = min(cpu[side].get(n, np.inf), run["cpu_s"])
                     m = evaluate_poses(run["poses"], truth[n]) if len(run["poses"]) >= 3 else None
-                    auc = (f"{m['auc1']:>6.1f} {m['auc5']:>6.1f} {m['auc10']:>6.1f} {m['rot_err_deg_median']:>8.3f}"
+                    auc = (f"{m['auc1']:>6.2f} {m['auc5']:>6.2f} {m['auc10']:>6.2f} {m['rot_err_deg_median']:>8.4f}"
                            if m else f"{'-':>6} {'-':>6} {'-':>6} {'-':>8}")
                     print(f"{n:>4} {side:<17} {run['wall_s']:>8.1f} {run['cpu_s']:>8.1f} {run['peak_rss_mb']:>8.0f} "
                           f"{len(run['poses']):>6}/{n:<3} {auc}", flush=True)
