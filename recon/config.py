@@ -136,6 +136,9 @@ class SfmOptions:
     abs_pose_min_inliers: int = option(30, "fewest PnP inliers to register an image", min=4)
     abs_pose_min_inlier_ratio: float = option(0.25, "smallest PnP inlier share", min=0, max=1)
     max_register_trials: int = option(5, "next-best candidates tried per step", min=1)
+    max_pair_contradiction: float = option(
+        0.5, "a PnP pose is rejected, and the structure-less registration tried instead, where the "
+        "inliers of its registered pairs that it contradicts exceed this × those it fits (0: off)", min=0)
     max_tries_per_image: int = option(2, "registration tries per image while the model does not grow", min=1)
     local_ba_images: int = option(6, "images in a local bundle adjustment", min=1)
     global_ba_growth: float = option(1.2, "global BA when the model grew by this factor", above=1)

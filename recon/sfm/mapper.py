@@ -24,6 +24,7 @@ from recon.camera.projection import (
     unproject,
 )
 from recon.config import SfmOptions
+from recon.geometry import skew
 from recon.io.database import TwoViewConfig
 from recon.sfm.ba import (
     BAOptions,
@@ -152,6 +153,11 @@ class IncrementalMapper:
         self.fixed_maps = [param_map(m, set()) for m in data.camera_models]
         self.failures: dict[int, str] = {}
         self.init_failure = ""  # why the last search found no initial pair
+        self.pairs_of: dict[int, list[tuple[int, int]]] = {}  # image -> the keys of its verified pairs
+        for pair, g in data.geometries.items():
+            if len(g.inliers):
+                for image in pair:
+                    self.pairs_of.setdefault(image, []).append(pair)
 
     @property
     def tracks(self) -> Tracks:
@@ -336,8 +342,59 @@ class IncrementalMapper:
         score = count * np.count_nonzero(vis.cells[images], axis=1) / 16.0
         return sorted(zip(score.tolist(), count.tolist(), images.tolist()), reverse=True)
 
+    def _contradiction(self, model: Model, image: int, R: np.ndarray, t: np.ndarray) -> tuple[int, int]:
+        """(inliers fitted, inliers contradicted) of the image's verified pairs with registered images
+        under the epipolar geometry that pose (R, t) implies: a pair contradicts it where fewer than half
+        of its inliers lie within ``max_reproj_error`` of it (Sampson)."""
+        pairs = [pair for pair in self.pairs_of.get(image, [])
+                 if (pair[1] if pair[0] == image else pair[0]) in model.R]
+        if not pairs:
+            return 0, 0
+        mine, theirs, Es, sizes = [], [], [], []
+        for pair in pairs:
+            inliers = self.data.geometries[pair].inliers.astype(np.int64)
+            k = 0 if pair[0] == image else 1
+            other = pair[1 - k]
+            R_new_from_other = R @ model.R[other].T
+            t_new_from_other = t - R_new_from_other @ model.t[other]
+            Es.append(skew(t_new_from_other / max(np.linalg.norm(t_new_from_other), 1e-12)) @ R_new_from_other)
+            mine.append(inliers[:, k])
+            theirs.append((other, inliers[:, 1 - k]))
+            sizes.append(len(inliers))
+        x_new = np.c_[self._normalised_groups(model, [(image, np.concatenate(mine))]), np.ones(sum(sizes))]
+        x_other = np.c_[self._normalised_groups(model, theirs), np.ones(sum(sizes))]
+        E = np.repeat(np.stack(Es), sizes, axis=0)  # x_newᵀ E x_other = 0
+        Ex = np.einsum("nij,nj->ni", E, x_other)
+        Etx = np.einsum("nji,nj->ni", E, x_new)
+        sampson = np.abs((x_new * Ex).sum(1)) / np.sqrt((Ex[:, :2] ** 2).sum(1) + (Etx[:, :2] ** 2).sum(1))
+        focal = model.unified[self.data.image_camera[image], :2].mean()
+        fit = np.add.reduceat(sampson < self.opt.max_reproj_error / focal, np.cumsum([0] + sizes[:-1]))
+        sizes = np.array(sizes)
+        contradicting = fit < 0.5 * sizes
+        return int(fit[~contradicting].sum()), int((sizes - fit)[contradicting].sum())
+
+    def _normalised_groups(self, model: Model, groups: list[tuple[int, np.ndarray]]) -> np.ndarray:
+        """Normalised coordinates of groups (image, its keypoint indices), concatenated: the keypoints
+        in tracks from the rows' cache (``_normalised_rows``, one call), the others unprojected."""
+        tracks = [self.tracks.of_keypoint[i][k] for i, k in groups]
+        inside = np.concatenate(tracks) >= 0
+        out = np.empty((len(inside), 2))
+        out[inside] = self._normalised_rows(model, np.concatenate(
+            [self.tracks.start[tr[tr >= 0]] + self.tracks.slot_of_keypoint[i][k[tr >= 0]]
+             for (i, k), tr in zip(groups, tracks)]))
+        offset = 0
+        for (i, k), tr in zip(groups, tracks):
+            if (tr < 0).any():
+                out[offset + np.flatnonzero(tr < 0)] = unproject(self.data.keypoints[i][k[tr < 0]],
+                                                                 model.unified[self.data.image_camera[i]])
+            offset += len(k)
+        return out
+
     def _register(self, model: Model, image: int) -> bool:
-        """PnP on the 2D-3D matches; where that fails, the structure-less fallback."""
+        """PnP on the 2D-3D matches; where that fails, or where its pose contradicts the image's verified
+        pairs with registered images (``max_pair_contradiction``: on repeated structure, PnP on the
+        points of a look-alike place puts the image there), the structure-less fallback, whose pose
+        starts from the image's strongest registered pair."""
         tr = self.tracks.of_keypoint[image]
         kps = np.nonzero(tr >= 0)[0]
         kps = kps[self._triangulated(model)[tr[kps]]]
@@ -356,8 +413,14 @@ class IncrementalMapper:
             return self._register_structureless(model, image, kps, reason)
         inl = inliers.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], np.eye(3), None, rvec, tvec)
-        model.R[image] = cv2.Rodrigues(rvec)[0]
-        model.t[image] = tvec.ravel()
+        R, t = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        if self.opt.max_pair_contradiction:
+            fitted, contradicted = self._contradiction(model, image, R, t)
+            if contradicted > self.opt.max_pair_contradiction * fitted:
+                reason = (f"PnP pose ({n_inl} of {len(kps)} inliers) contradicted by its pairs with registered "
+                          f"images: {contradicted} of their inliers against {fitted} fitted")
+                return self._register_structureless(model, image, kps, reason)
+        model.R[image], model.t[image] = R, t
         self._attach_observations(model, image, kps)
         return True
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -608,6 +610,22 @@ def test_global_mapper_holds_on_repeated_facades():
     model = result.models[0]
     assert len(result.models) == 1 and len(model.R) == 60 and not result.unregistered
     metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, {i: (R[i], t[i]) for i in range(60)})
+    assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
+
+
+def test_incremental_mapper_holds_on_repeated_facades(caplog):
+    """The 30-view courtyard of alike façades: PnP on a look-alike place's points put images 180° off
+    (AUC@5 38 without the check); a pose that the image's verified pairs with registered images
+    contradict goes to the structure-less registration instead, and the model holds."""
+    from recon.synthetic.tracks import courtyard_input
+
+    data, R, t = courtyard_input(30)
+    with caplog.at_level(logging.INFO, logger="recon.sfm"):
+        result = IncrementalMapper(data, SfmOptions(max_cluster_size=0)).run()
+    model = result.models[0]
+    assert len(result.models) == 1 and len(model.R) == 30
+    assert any("contradicted by its pairs" in r.getMessage() for r in caplog.records)
+    metrics = evaluate_poses({i: (model.R[i], model.t[i]) for i in model.R}, {i: (R[i], t[i]) for i in range(30)})
     assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
 
 
