@@ -334,9 +334,8 @@ class GlobalMapper:
             camera_models=self.data.camera_models, camera_unified=unified.copy(),
             geometries={(index[i], index[j]): g for (i, j), g in self.data.geometries.items()
                         if i in index and j in index})
-        # the seed's PnP poses unchecked against its pairs (max_pair_contradiction): on the 30-view
-        # courtyard the check sent two to the 2D-2D registration, the seed's focal came out 8 % off
-        # and the global model's AUC@5 fell from 97.3 to 73.0
+        # the seed's PnP poses unchecked against its pairs (max_pair_contradiction): it only supplies
+        # intrinsics, which the check's 2D-2D registrations made worse (README, *Repeated structure*)
         result = IncrementalMapper(subset, replace(self.opt, max_models=1, max_pair_contradiction=0), self.log).run()
         if not result.models or len(result.models[0].R) < len(seed) / 2:
             return unified
