@@ -24,7 +24,7 @@ from recon.camera.projection import (
     unproject,
 )
 from recon.config import SfmOptions
-from recon.geometry import skew
+from recon.geometry.two_view import essential_from_pose, sampson_errors
 from recon.io.database import TwoViewConfig
 from recon.sfm.ba import (
     BAOptions,
@@ -346,32 +346,26 @@ class IncrementalMapper:
         """(inliers fitted, inliers contradicted) of the image's verified pairs with registered images
         under the epipolar geometry that pose (R, t) implies: a pair contradicts it where fewer than half
         of its inliers lie within ``max_reproj_error`` of it (Sampson)."""
-        pairs = [pair for pair in self.pairs_of.get(image, [])
-                 if (pair[1] if pair[0] == image else pair[0]) in model.R]
+        pairs = [(pair, 0 if pair[0] == image else 1) for pair in self.pairs_of.get(image, [])]
+        pairs = [(pair, k) for pair, k in pairs if pair[1 - k] in model.R]
         if not pairs:
             return 0, 0
-        mine, theirs, Es, sizes = [], [], [], []
-        for pair in pairs:
-            inliers = self.data.geometries[pair].inliers.astype(np.int64)
-            k = 0 if pair[0] == image else 1
-            other = pair[1 - k]
-            R_new_from_other = R @ model.R[other].T
-            t_new_from_other = t - R_new_from_other @ model.t[other]
-            Es.append(skew(t_new_from_other / max(np.linalg.norm(t_new_from_other), 1e-12)) @ R_new_from_other)
-            mine.append(inliers[:, k])
-            theirs.append((other, inliers[:, 1 - k]))
-            sizes.append(len(inliers))
-        x_new = np.c_[self._normalised_groups(model, [(image, np.concatenate(mine))]), np.ones(sum(sizes))]
-        x_other = np.c_[self._normalised_groups(model, theirs), np.ones(sum(sizes))]
-        E = np.repeat(np.stack(Es), sizes, axis=0)  # x_newᵀ E x_other = 0
-        Ex = np.einsum("nij,nj->ni", E, x_other)
-        Etx = np.einsum("nji,nj->ni", E, x_new)
-        sampson = np.abs((x_new * Ex).sum(1)) / np.sqrt((Ex[:, :2] ** 2).sum(1) + (Etx[:, :2] ** 2).sum(1))
-        focal = model.unified[self.data.image_camera[image], :2].mean()
-        fit = np.add.reduceat(sampson < self.opt.max_reproj_error / focal, np.cumsum([0] + sizes[:-1]))
-        sizes = np.array(sizes)
-        contradicting = fit < 0.5 * sizes
-        return int(fit[~contradicting].sum()), int((sizes - fit)[contradicting].sum())
+        inliers = [self.data.geometries[pair].inliers.astype(np.int64) for pair, _ in pairs]
+        x_new = self._normalised_groups(model, [(image, np.concatenate([m[:, k] for m, (_, k) in zip(inliers, pairs)]))])
+        x_other = self._normalised_groups(model, [(pair[1 - k], m[:, 1 - k]) for m, (pair, k) in zip(inliers, pairs)])
+        threshold = self.opt.max_reproj_error / model.unified[self.data.image_camera[image], :2].mean()
+        fitted = contradicted = offset = 0
+        for m, (pair, k) in zip(inliers, pairs):
+            rows = slice(offset, offset + len(m))
+            offset += len(m)
+            R_new_from_other = R @ model.R[pair[1 - k]].T
+            E = essential_from_pose(R_new_from_other, t - R_new_from_other @ model.t[pair[1 - k]])
+            fit = int(np.count_nonzero(np.abs(sampson_errors(E, x_other[rows], x_new[rows])) < threshold))
+            if fit < 0.5 * len(m):
+                contradicted += len(m) - fit
+            else:
+                fitted += fit
+        return fitted, contradicted
 
     def _normalised_groups(self, model: Model, groups: list[tuple[int, np.ndarray]]) -> np.ndarray:
         """Normalised coordinates of groups (image, its keypoint indices), concatenated: the keypoints
