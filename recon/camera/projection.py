@@ -92,14 +92,21 @@ def project(Xc: np.ndarray, unified: np.ndarray, jacobians: bool = False):
 
 
 def unproject(pixels: np.ndarray, unified: np.ndarray, iterations: int = 20) -> np.ndarray:
-    """Normalised coordinates (N, 2) (x/z, y/z) of pixels; distortion inverted by Gauss-Newton."""
+    """Normalised coordinates (N, 2) (x/z, y/z) of pixels; distortion inverted by Gauss-Newton.
+
+    Each pixel iterates until its own step is below 1e-14 (or ``iterations``), so its result does not
+    depend on the other pixels of the call."""
     pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
     fx, fy, cx, cy, k1, k2, p1, p2 = unified
     xd, yd = (pixels[:, 0] - cx) / fx, (pixels[:, 1] - cy) / fy  # the distorted normalised coordinates
     if not np.any(unified[4:]):
         return np.stack([xd, yd], axis=1)
+    out = np.empty((len(pixels), 2))
+    active = np.arange(len(pixels))  # the pixels still iterating; u, v their estimates
     u, v = xd.copy(), yd.copy()
     for _ in range(iterations):
+        if not len(active):
+            break
         uu, vv, uv = u * u, v * v, u * v
         r2 = uu + vv
         radial = 1 + k1 * r2 + k2 * r2 * r2
@@ -114,6 +121,10 @@ def unproject(pixels: np.ndarray, unified: np.ndarray, iterations: int = 20) -> 
         su, sv = (d * ex - b * ey) / det, (a * ey - b * ex) / det
         u += su
         v += sv
-        if max(np.abs(su).max(initial=0.0), np.abs(sv).max(initial=0.0)) < 1e-14:
-            break
-    return np.stack([u, v], axis=1)
+        done = np.maximum(np.abs(su), np.abs(sv)) < 1e-14
+        if done.any():
+            out[active[done]] = np.stack([u[done], v[done]], axis=1)
+            going = ~done
+            active, u, v, xd, yd = active[going], u[going], v[going], xd[going], yd[going]
+    out[active] = np.stack([u, v], axis=1)
+    return out

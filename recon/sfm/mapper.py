@@ -174,13 +174,8 @@ class IncrementalMapper:
 
     # --- helpers --------------------------------------------------------------------------------
     def _normalised(self, model: Model, image: int, kp_idx: np.ndarray) -> np.ndarray:
-        """Normalised coordinates of an image's keypoints: ``_normalised_rows`` where all are in
-        tracks; otherwise (an initial pair's or a structure-less registration's inliers outside any
-        track) unprojected each time."""
-        track = self.tracks.of_keypoint[image][kp_idx]
-        if np.all(track >= 0):
-            return self._normalised_rows(model, self.tracks.start[track] + self.tracks.slot_of_keypoint[image][kp_idx])
-        return unproject(self.data.keypoints[image][kp_idx], model.unified[self.data.image_camera[image]])
+        """Normalised coordinates of an image's keypoints (``_normalised_groups`` of one group)."""
+        return self._normalised_groups(model, [(image, kp_idx)])
 
     def _normalised_rows(self, model: Model, rows: np.ndarray) -> np.ndarray:
         """Normalised coordinates (n, 2) of rows of ``tracks.flat``, each unprojected once per value
@@ -369,7 +364,8 @@ class IncrementalMapper:
 
     def _normalised_groups(self, model: Model, groups: list[tuple[int, np.ndarray]]) -> np.ndarray:
         """Normalised coordinates of groups (image, its keypoint indices), concatenated: the keypoints
-        in tracks from the rows' cache (``_normalised_rows``, one call), the others unprojected."""
+        in tracks from the rows' cache (``_normalised_rows``, one call), the others (an initial pair's
+        or a structure-less registration's inliers outside any track) unprojected each time."""
         tracks = [self.tracks.of_keypoint[i][k] for i, k in groups]
         inside = np.concatenate(tracks) >= 0
         out = np.empty((len(inside), 2))
@@ -436,8 +432,8 @@ class IncrementalMapper:
             uv=self._normalised(model, image, kps) if len(kps) else np.zeros((0, 2)),
             R=np.concatenate([np.repeat(model.R[o][None], len(kn), 0) for o, kn, _ in pairs]),
             t=np.concatenate([np.repeat(model.t[o][None], len(kn), 0) for o, kn, _ in pairs]),
-            x_new=np.concatenate([self._normalised(model, image, kn) for _, kn, _ in pairs]),
-            x_reg=np.concatenate([self._normalised(model, o, kr) for o, _, kr in pairs]),
+            x_new=self._normalised_groups(model, [(image, kn) for _, kn, _ in pairs]),
+            x_reg=self._normalised_groups(model, [(o, kr) for o, _, kr in pairs]),
             image=np.concatenate([np.full(len(kn), o) for o, kn, _ in pairs]),
         )
         focal = model.unified[self.data.image_camera[image], :2].mean()

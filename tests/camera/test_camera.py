@@ -31,6 +31,17 @@ def test_projection_round_trip_and_matches_pycolmap(model):
     np.testing.assert_allclose(pix, cam.img_from_cam(X), atol=1e-9)
 
 
+def test_unprojection_of_a_pixel_does_not_depend_on_its_batch():
+    """Each pixel's Gauss-Newton stops on its own step: the mapper unprojects the same keypoint in
+    batches of different sizes, and its models must not depend on which batch it was in."""
+    unified = to_unified(CAMERA_MODELS["OPENCV"][0], PARAMS["OPENCV"])
+    pixels = np.random.default_rng(0).uniform(0, 640, (500, 2))
+    together = unproject(pixels, unified)
+    alone = np.array([unproject(p, unified)[0] for p in pixels[:100]])
+    np.testing.assert_array_equal(together[:100], alone)  # with a batch-wide stop, 9 of these 100 differed
+    np.testing.assert_array_equal(together[:250], unproject(pixels[:250], unified))
+
+
 @pytest.mark.parametrize("model", list(CAMERA_MODELS))
 def test_analytic_jacobians_match_finite_differences(model):
     unified = to_unified(CAMERA_MODELS[model][0], PARAMS[model])
