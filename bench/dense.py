@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from recon.executor import die_with_parent
 from recon.synthetic.datasets import shared_datasets_dir
 
 TEMPLE_BOX = (np.array([-0.073568, 0.021728, -0.012445]), np.array([0.028855, 0.181892, 0.062736]))
@@ -158,7 +159,7 @@ def synthetic(name: str, tmp: Path, args) -> None:
             # in a fresh process: a driver's memory is not returned to the system between runs
             sets = [a for o in overrides for a in ("--set", o)]
             out = subprocess.run([sys.executable, __file__, "--stages-of", str(ws.root), *sets],
-                                 capture_output=True, text=True, check=True)
+                                 capture_output=True, text=True, check=True, preexec_fn=die_with_parent)
             stages = json.loads(out.stdout.strip().splitlines()[-1])
             d, f, m = stages["dense"], stages["fusion"], stages["mesh"]
             print(f"synthetic {name} ({label}) {method}: dense {d['wall_s']:.1f} s (driver {d['peak_mb']:.0f} MiB, "

@@ -46,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from recon.executor import die_with_parent
+
 
 def stage_time(images: Path, ws_dir: Path, until: str, executor: str, workers: int, overrides=()) -> float:
     from recon.config import load_options
@@ -66,7 +68,7 @@ def stage_time(images: Path, ws_dir: Path, until: str, executor: str, workers: i
 def timed(images: Path, ws: Path, stage: str, executor: str, workers: int, overrides) -> float:
     """stage_time in a child process, so that no run inherits another's state."""
     args = [sys.executable, __file__, "--one", str(images), str(ws), stage, executor, str(workers), *overrides]
-    out = subprocess.run(args, capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(args, capture_output=True, text=True, check=True, preexec_fn=die_with_parent).stdout
     return float(out.strip().splitlines()[-1])
 
 
@@ -186,7 +188,7 @@ def map_in_fresh_process(side: str, database: Path, out: Path) -> dict:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=die_with_parent) as pool:
         return pool.submit(map_side, side, str(database), str(out)).result()
 
 
@@ -240,14 +242,15 @@ def end_to_end(n_views: int, scene_dir: Path) -> None:
     if not (scene_dir / "scene.json").exists():
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "recon", "synth", str(scene_dir), "--scene", "aerial", "--views",
-                        str(n_views), "--size", "1024x768"], check=True, capture_output=True)
+                        str(n_views), "--size", "1024x768"], check=True, capture_output=True,
+                       preexec_fn=die_with_parent)
         print(f"rendered {n_views} views into {scene_dir} in {time.perf_counter() - t0:.0f} s (not counted)")
     gt = poses_of(pycolmap.Reconstruction(str(scene_dir / "gt" / "sparse")))
     with tempfile.TemporaryDirectory() as tmp:
         ws = Path(tmp) / "ws"
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "recon", "run", str(scene_dir / "images"), "-o", str(ws), "--until",
-                        "sfm", "--quiet"], check=True)
+                        "sfm", "--quiet"], check=True, preexec_fn=die_with_parent)
         wall = time.perf_counter() - t0
         stages = json.loads((ws / "summary.json").read_text())["stages"]
         print(f"aerial survey, {len(gt)} views of 1024x768: recon run --until sfm, {wall:.0f} s in all")

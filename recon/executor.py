@@ -71,11 +71,12 @@ def _init_worker() -> None:
 
     cv2.setNumThreads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the driver handles it
-    _die_with_parent()
+    die_with_parent()
 
 
-def _die_with_parent() -> None:
-    """Linux: this worker is killed when the driver dies (even by SIGKILL), instead of waiting forever."""
+def die_with_parent() -> None:
+    """Linux: this process is killed when its parent dies (even by SIGKILL), instead of running on
+    orphaned (a worker, or a benchmark's child)."""
     import ctypes
     import signal
 
