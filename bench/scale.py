@@ -2,7 +2,8 @@
 
     python bench/scale.py [IMAGES]       (default: the embedded temple sample)
     python bench/scale.py --sequence N [--cluster-size C]   (cluster-split SfM only; default 200, 50)
-    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial|courtyard] [--sides S1,S2] [--repeat K]   (mapping time by N)
+    python bench/scale.py --mapping 50,100,200,400 [--scene sequence|aerial|courtyard] [--sides S1,S2] [--repeat K]
+                          [--seeds 0,1,2]   (mapping time by N)
     python bench/scale.py --end-to-end N [--scene-dir DIR]   (rendered aerial survey: features → sparse)
 
 Prints the wall time of feature extraction and of the depth maps (dense stage at 640 px) per
@@ -19,7 +20,9 @@ process's threads; steadier than wall time where the machine is shared), the pro
 the images registered in the largest model and AUC@1/5/10 against the true cameras; then our times
 over COLMAP's and GLOMAP's and the growth exponent of each side's times (least-squares slope of log
 time on log N, over N ≥ 100). ``--repeat K``: K sweeps over every N and side, one after the other,
-the fastest of each counting. One local worker runs in-process
+the fastest of each counting. ``--seeds``: one scene per seed of its random points, noise and wrong
+matches (default 0 alone); with several, the times are summed over the seeds and each side's mean
+AUC per N is printed, so that a difference of one scene can be told from a systematic one. One local worker runs in-process
 and is held to one thread here (OpenCV would otherwise use every core), so the ratio is one core
 against two. Each configuration runs in a fresh Python process from a fresh workspace; the sparse
 model for the dense stage is computed once and copied.
@@ -104,7 +107,7 @@ def sequence_sfm(n_images: int, cluster_size: int, workers: int = 2) -> None:
     print(f"split / unsplit wall time: {rows['split'] / rows['unsplit']:.2f}")
 
 
-def write_synthetic_database(scene: str, n_images: int, path: Path):
+def write_synthetic_database(scene: str, n_images: int, path: Path, seed: int = 0):
     """A synthetic scene's keypoints and verified matches as a COLMAP database; the true poses."""
     from dataclasses import replace
 
@@ -120,7 +123,8 @@ def write_synthetic_database(scene: str, n_images: int, path: Path):
         sequence_input,
     )
 
-    data, R, t = {"aerial": aerial_input, "courtyard": courtyard_input, "sequence": sequence_input}[scene](n_images)
+    scenes = {"aerial": aerial_input, "courtyard": courtyard_input, "sequence": sequence_input}
+    data, R, t = scenes[scene](n_images, seed=seed)
     with Database(path) as db:
         camera = db.add_camera(data.camera_models[0], WIDTH, HEIGHT,
                                from_unified(data.camera_models[0], data.camera_unified[0]),
@@ -192,34 +196,48 @@ def map_in_fresh_process(side: str, database: Path, out: Path) -> dict:
         return pool.submit(map_side, side, str(database), str(out)).result()
 
 
-def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES, repeat: int = 1) -> None:
+def mapping_scale(sizes: list[int], scene: str, sides: tuple[str, ...] = SIDES, repeat: int = 1,
+                  seeds: tuple[int, ...] = (0,)) -> None:
     """Mapping time by N: ours against pycolmap's incremental and global mappers (module docstring);
     ``sides``: some of ``SIDES``; ``repeat``: sweeps over every N and side, one after the other, of
     which each side's fastest run at each N counts (a drift of the machine's speed during a sweep
-    then biases no N)."""
+    then biases no N); ``seeds``: the scenes at each N (times summed over them, AUC averaged)."""
     from recon.eval.poses import evaluate_poses
 
     print(f"synthetic {scene}, mapping only: each side reads the same database in a fresh process")
-    wall = {s: {} for s in sides}
+    wall = {s: {} for s in sides}  # side → (N, seed) → the fastest run's seconds
     cpu = {s: {} for s in sides}
-    print(f"{'N':>4} {'side':<17} {'map s':>8} {'cpu s':>8} {'peak MiB':>8} {'registered':>10} {'AUC@1':>6} "
-          f"{'AUC@5':>6} {'AUC@10':>6} {'rot° med':>8}")
+    auc = {s: {} for s in sides}  # side → (N, seed) → AUC@1/5/10 (0 where it failed)
+    seed_column = f" {'seed':>4}" if len(seeds) > 1 else ""
+    print(f"{'N':>4}{seed_column} {'side':<17} {'map s':>8} {'cpu s':>8} {'peak MiB':>8} {'registered':>10} "
+          f"{'AUC@1':>6} {'AUC@5':>6} {'AUC@10':>6} {'rot° med':>8}")
     with tempfile.TemporaryDirectory() as tmp:
-        truth = {n: write_synthetic_database(scene, n, Path(tmp) / f"{scene}_{n}.db") for n in sizes}
+        databases = {(n, seed): Path(tmp) / f"{scene}_{n}_{seed}.db" for n in sizes for seed in seeds}
+        truth = {key: write_synthetic_database(scene, key[0], db, key[1]) for key, db in databases.items()}
         os.sync()  # the databases on disk before the first side runs, not flushed while it does
         for sweep in range(repeat):
-            for n in sizes:
+            for (n, seed), database in databases.items():
                 for side in sides:
-                    run = map_in_fresh_process(side, Path(tmp) / f"{scene}_{n}.db", Path(tmp) / f"{side}_{n}_{sweep}")
-                    wall[side][n] = min(wall[side].get(n, np.inf), run["wall_s"])
-                    cpu[side][n] = min(cpu[side].get(n, np.inf), run["cpu_s"])
-                    m = evaluate_poses(run["poses"], truth[n]) if len(run["poses"]) >= 3 else None
-                    auc = (f"{m['auc1']:>6.2f} {m['auc5']:>6.2f} {m['auc10']:>6.2f} {m['rot_err_deg_median']:>8.4f}"
-                           if m else f"{'-':>6} {'-':>6} {'-':>6} {'-':>8}")
-                    print(f"{n:>4} {side:<17} {run['wall_s']:>8.1f} {run['cpu_s']:>8.1f} {run['peak_rss_mb']:>8.0f} "
-                          f"{len(run['poses']):>6}/{n:<3} {auc}", flush=True)
+                    run = map_in_fresh_process(side, database, Path(tmp) / f"{side}_{n}_{seed}_{sweep}")
+                    wall[side][n, seed] = min(wall[side].get((n, seed), np.inf), run["wall_s"])
+                    cpu[side][n, seed] = min(cpu[side].get((n, seed), np.inf), run["cpu_s"])
+                    m = evaluate_poses(run["poses"], truth[n, seed]) if len(run["poses"]) >= 3 else None
+                    auc[side][n, seed] = (m["auc1"], m["auc5"], m["auc10"]) if m else (0.0, 0.0, 0.0)
+                    accuracy = (f"{m['auc1']:>6.2f} {m['auc5']:>6.2f} {m['auc10']:>6.2f} {m['rot_err_deg_median']:>8.4f}"
+                                if m else f"{'-':>6} {'-':>6} {'-':>6} {'-':>8}")
+                    seed_cell = f" {seed:>4}" if len(seeds) > 1 else ""
+                    print(f"{n:>4}{seed_cell} {side:<17} {run['wall_s']:>8.1f} {run['cpu_s']:>8.1f} "
+                          f"{run['peak_rss_mb']:>8.0f} {len(run['poses']):>6}/{n:<3} {accuracy}", flush=True)
     if repeat > 1:
         print(f"fastest of {repeat} sweeps:")
+    if len(seeds) > 1:
+        print(f"mean AUC@1/5/10 over the {len(seeds)} seeds:")
+        for n in sizes:
+            for side in sides:
+                mean = np.mean([auc[side][n, seed] for seed in seeds], axis=0)
+                print(f"{n:>4} {side:<17} {mean[0]:>6.2f} {mean[1]:>6.2f} {mean[2]:>6.2f}")
+    wall, cpu = ({s: {n: sum(times[s][n, seed] for seed in seeds) for n in sizes} for s in sides}
+                 for times in (wall, cpu))
     for n in sizes:
         for ours, theirs in (("recon-incremental", "colmap"), ("recon-global", "glomap")):
             if ours in sides and theirs in sides:
@@ -292,13 +310,14 @@ def main() -> int:
         scene = sys.argv[sys.argv.index("--scene") + 1] if "--scene" in sys.argv else "sequence"
         sides = tuple(sys.argv[sys.argv.index("--sides") + 1].split(",")) if "--sides" in sys.argv else SIDES
         repeat = int(sys.argv[sys.argv.index("--repeat") + 1]) if "--repeat" in sys.argv else 1
+        seeds = sys.argv[sys.argv.index("--seeds") + 1] if "--seeds" in sys.argv else "0"
         if set(sides) - set(SIDES):
             print(f"--sides: each of {', '.join(SIDES)}", file=sys.stderr)
             return 2
         if scene not in ("sequence", "aerial", "courtyard"):
             print("--scene: sequence, aerial or courtyard", file=sys.stderr)
             return 2
-        mapping_scale([int(n) for n in sizes.split(",")], scene, sides, repeat)
+        mapping_scale([int(n) for n in sizes.split(",")], scene, sides, repeat, tuple(int(k) for k in seeds.split(",")))
         return 0
     if sys.argv[1:2] == ["--sequence"]:
         n = int(sys.argv[2]) if len(sys.argv) > 2 else 200
