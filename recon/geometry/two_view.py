@@ -17,6 +17,17 @@ def sampson_errors(E: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
     return _sampson_stack(E[None, None], _homogeneous(n1)[None, None], _homogeneous(n2)[None, None])[0, 0]
 
 
+def depths(R: np.ndarray, t: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depths (z1, z2) of the correspondences in each camera: z2 x2 = z1 R x1 + t in least squares,
+    per correspondence (homogeneous x = (n, 1)); both positive where the point is in front."""
+    a, b = _homogeneous(n1) @ R.T, _homogeneous(n2)
+    aa, bb, ab = (a * a).sum(1), (b * b).sum(1), (a * b).sum(1)
+    at, bt = a @ t, b @ t
+    det = aa * bb - ab * ab  # 0 where the rays are parallel
+    det = np.where(det == 0, 1e-18, det)
+    return (ab * bt - bb * at) / det, (aa * bt - ab * at) / det
+
+
 def _homogeneous(n: np.ndarray) -> np.ndarray:
     return np.concatenate([n, np.ones(n.shape[:-1] + (1,))], axis=-1)
 

@@ -45,7 +45,7 @@ from scipy.spatial.transform import Rotation
 from recon.camera.projection import unproject
 from recon.config import SfmOptions
 from recon.geometry import skew
-from recon.geometry.two_view import refine_relative_poses, sampson_errors
+from recon.geometry.two_view import depths, refine_relative_poses, sampson_errors
 from recon.sfm.mapper import IncrementalMapper, Model, SfmInput, SfmResult
 from recon.sfm.tracks import build_tracks
 
@@ -153,16 +153,8 @@ def _count_in_front(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray
     """How many correspondences (normalised) the pose (R, t) puts in front of both cameras, counted on
     up to ``sample`` of them (evenly spaced) and scaled to all."""
     step = max(1, len(x1) // sample)
-    a = np.c_[x1[::step], np.ones(len(x1[::step]))]
-    b = np.c_[x2[::step], np.ones(len(x2[::step]))]
-    # depths z1, z2 with z2 b = z1 R a + t, least squares per correspondence
-    A = np.stack([a @ R.T, -b], axis=2)  # (n, 3, 2)
-    AtA = np.einsum("nki,nkj->nij", A, A)
-    Atb = -np.einsum("nki,k->ni", A, t)
-    det = AtA[:, 0, 0] * AtA[:, 1, 1] - AtA[:, 0, 1] * AtA[:, 1, 0]
-    z1 = (AtA[:, 1, 1] * Atb[:, 0] - AtA[:, 0, 1] * Atb[:, 1]) / np.where(det == 0, 1e-18, det)
-    z2 = (AtA[:, 0, 0] * Atb[:, 1] - AtA[:, 1, 0] * Atb[:, 0]) / np.where(det == 0, 1e-18, det)
-    return int(round(((z1 > 0) & (z2 > 0)).sum() * len(x1) / max(len(a), 1)))
+    z1, z2 = depths(R, t, x1[::step], x2[::step])
+    return int(round(((z1 > 0) & (z2 > 0)).sum() * len(x1) / max(len(z1), 1)))
 
 
 def average_rotations(n: int, pairs: dict, iterations: int = 100, sigma_deg: float = 5.0):

@@ -24,7 +24,7 @@ from recon.camera.projection import (
     unproject,
 )
 from recon.config import SfmOptions
-from recon.geometry.two_view import essential_from_pose, sampson_errors
+from recon.geometry.two_view import depths, essential_from_pose, sampson_errors
 from recon.io.database import TwoViewConfig
 from recon.sfm.ba import (
     BAOptions,
@@ -129,6 +129,9 @@ class SfmResult:
 
 
 INIT_HUB_IMAGES = 3  # initial pair: every pair of this many best-connected images is a candidate
+WEAK_PAIR_SHARE = 0.25  # registration order: an image is tried last while its registered pairs have < this × the
+# inliers of its strongest pair with an unregistered image
+CHEIRALITY_MIN_PARALLAX_DEG = 1.0  # pair check: where rays meet at a smaller angle, noise decides the depths' sign
 
 
 class IncrementalMapper:
@@ -339,8 +342,11 @@ class IncrementalMapper:
 
     def _contradiction(self, model: Model, image: int, R: np.ndarray, t: np.ndarray) -> tuple[int, int]:
         """(inliers fitted, inliers contradicted) of the image's verified pairs with registered images
-        under the epipolar geometry that pose (R, t) implies: a pair contradicts it where fewer than half
-        of its inliers lie within ``max_reproj_error`` of it (Sampson)."""
+        under the relative poses that pose (R, t) implies: a pair contradicts it where fewer than half
+        of its inliers fit, that is lie within ``max_reproj_error`` of the epipolar geometry (Sampson)
+        and, where their rays meet at ``CHEIRALITY_MIN_PARALLAX_DEG`` or more, in front of both cameras.
+        The epipolar geometry alone does not tell a pose from its twin turned 180° about the baseline
+        (the twisted pair): walking along a courtyard's wall, that twin looks at the opposite one."""
         pairs = [(pair, 0 if pair[0] == image else 1) for pair in self.pairs_of.get(image, [])]
         pairs = [(pair, k) for pair, k in pairs if pair[1 - k] in model.R]
         if not pairs:
@@ -354,13 +360,27 @@ class IncrementalMapper:
             rows = slice(offset, offset + len(m))
             offset += len(m)
             R_new_from_other = R @ model.R[pair[1 - k]].T
-            E = essential_from_pose(R_new_from_other, t - R_new_from_other @ model.t[pair[1 - k]])
-            fit = int(np.count_nonzero(np.abs(sampson_errors(E, x_other[rows], x_new[rows])) < threshold))
+            t_new_from_other = t - R_new_from_other @ model.t[pair[1 - k]]
+            x1, x2 = x_other[rows], x_new[rows]
+            fits = np.abs(sampson_errors(essential_from_pose(R_new_from_other, t_new_from_other), x1, x2)) < threshold
+            z1, z2 = depths(R_new_from_other, t_new_from_other, x1, x2)
+            low_parallax = _ray_cosines(R_new_from_other, x1, x2) > np.cos(np.radians(CHEIRALITY_MIN_PARALLAX_DEG))
+            fit = int(np.count_nonzero(fits & (((z1 > 0) & (z2 > 0)) | low_parallax)))
             if fit < 0.5 * len(m):
                 contradicted += len(m) - fit
             else:
                 fitted += fit
         return fitted, contradicted
+
+    def _weakly_linked(self, model: Model, image: int) -> bool:
+        """Whether the image's verified pairs with registered images all have fewer than
+        ``WEAK_PAIR_SHARE`` × the inliers of its strongest pair with an unregistered one."""
+        best = [0, 0]  # the most inliers with a registered image, with an unregistered one
+        for pair in self.pairs_of.get(image, []):
+            other = pair[0] if pair[1] == image else pair[1]
+            k = 0 if other in model.R else 1
+            best[k] = max(best[k], len(self.data.geometries[pair].inliers))
+        return best[0] < WEAK_PAIR_SHARE * best[1]
 
     def _normalised_groups(self, model: Model, groups: list[tuple[int, np.ndarray]]) -> np.ndarray:
         """Normalised coordinates of groups (image, its keypoint indices), concatenated: the keypoints
@@ -631,9 +651,12 @@ class IncrementalMapper:
         tries: dict[int, int] = {}
         while True:
             registered = False
-            for _, _, image in self._next_images(model, excluded)[: self.opt.max_register_trials]:
-                if tries.get(image, 0) >= self.opt.max_tries_per_image:
-                    continue
+            candidates = [image for _, _, image in self._next_images(model, excluded)[: self.opt.max_register_trials]
+                          if tries.get(image, 0) < self.opt.max_tries_per_image]
+            # first the images whose strongest pairs are registered: one whose registered pairs are weak
+            # against a pair with an unregistered image may see the model only through look-alikes
+            waiting = {image for image in candidates if self._weakly_linked(model, image)}
+            for image in [i for i in candidates if i not in waiting] + [i for i in candidates if i in waiting]:
                 if self._register(model, image):
                     registered = True
                     break
@@ -829,6 +852,13 @@ def _triangulate_two(n1, n2, R, t) -> np.ndarray:
     P2 = np.hstack([R, t.reshape(3, 1)])
     X = cv2.triangulatePoints(P1, P2, n1.T.astype(float), n2.T.astype(float))
     return (X[:3] / np.where(np.abs(X[3]) < 1e-12, 1e-12, X[3])).T
+
+
+def _ray_cosines(R: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
+    """Cosines of the angles between the rays of correspondences (normalised) in camera 2's frame,
+    camera 1's turned by R: the parallax, for a point in front of both cameras."""
+    a, b = np.c_[n1, np.ones(len(n1))] @ R.T, np.c_[n2, np.ones(len(n2))]
+    return (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
 
 
 def _ray_angles_deg(X: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:

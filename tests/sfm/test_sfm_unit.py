@@ -613,13 +613,17 @@ def test_global_mapper_holds_on_repeated_facades():
     assert metrics["auc5"] > 90 and metrics["rot_err_deg_median"] < 0.2, metrics
 
 
-def test_incremental_mapper_holds_on_repeated_facades(caplog):
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_incremental_mapper_holds_on_repeated_facades(caplog, seed):
     """The 30-view courtyard of alike façades: PnP on a look-alike place's points put images 180° off
     (AUC@5 38 without the check); a pose that the image's verified pairs with registered images
-    contradict goes to the structure-less registration instead, and the model holds."""
+    contradict goes to the structure-less registration instead, and the model holds. Seed 3: the pose
+    turned 180° about its pairs' baselines fits their epipolar geometry, not their cheirality (19.8
+    without it). Seed 1: an image seen by the model only through look-alike pairs waits for its
+    strong pairs (57.5 when it was registered first)."""
     from recon.synthetic.tracks import courtyard_input
 
-    data, R, t = courtyard_input(30)
+    data, R, t = courtyard_input(30, seed=seed)
     with caplog.at_level(logging.INFO, logger="recon.sfm"):
         result = IncrementalMapper(data, SfmOptions(max_cluster_size=0)).run()
     model = result.models[0]
