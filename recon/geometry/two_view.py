@@ -28,6 +28,13 @@ def depths(R: np.ndarray, t: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> tupl
     return (ab * bt - bb * at) / det, (aa * bt - ab * at) / det
 
 
+def ray_cosines(R: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
+    """Cosines of the angles between the correspondences' rays in camera 2's frame (camera 1's turned
+    by R): the parallax, for a point in front of both cameras."""
+    a, b = _homogeneous(n1) @ R.T, _homogeneous(n2)
+    return (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+
+
 def _homogeneous(n: np.ndarray) -> np.ndarray:
     return np.concatenate([n, np.ones(n.shape[:-1] + (1,))], axis=-1)
 

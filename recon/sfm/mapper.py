@@ -24,7 +24,12 @@ from recon.camera.projection import (
     unproject,
 )
 from recon.config import SfmOptions
-from recon.geometry.two_view import depths, essential_from_pose, sampson_errors
+from recon.geometry.two_view import (
+    depths,
+    essential_from_pose,
+    ray_cosines,
+    sampson_errors,
+)
 from recon.io.database import TwoViewConfig
 from recon.sfm.ba import (
     BAOptions,
@@ -364,7 +369,7 @@ class IncrementalMapper:
             x1, x2 = x_other[rows], x_new[rows]
             fits = np.abs(sampson_errors(essential_from_pose(R_new_from_other, t_new_from_other), x1, x2)) < threshold
             z1, z2 = depths(R_new_from_other, t_new_from_other, x1, x2)
-            low_parallax = _ray_cosines(R_new_from_other, x1, x2) > np.cos(np.radians(CHEIRALITY_MIN_PARALLAX_DEG))
+            low_parallax = ray_cosines(R_new_from_other, x1, x2) > np.cos(np.radians(CHEIRALITY_MIN_PARALLAX_DEG))
             fit = int(np.count_nonzero(fits & (((z1 > 0) & (z2 > 0)) | low_parallax)))
             if fit < 0.5 * len(m):
                 contradicted += len(m) - fit
@@ -655,8 +660,7 @@ class IncrementalMapper:
                           if tries.get(image, 0) < self.opt.max_tries_per_image]
             # first the images whose strongest pairs are registered: one whose registered pairs are weak
             # against a pair with an unregistered image may see the model only through look-alikes
-            waiting = {image for image in candidates if self._weakly_linked(model, image)}
-            for image in [i for i in candidates if i not in waiting] + [i for i in candidates if i in waiting]:
+            for image in sorted(candidates, key=lambda i: self._weakly_linked(model, i)):  # stable: rank kept
                 if self._register(model, image):
                     registered = True
                     break
@@ -852,13 +856,6 @@ def _triangulate_two(n1, n2, R, t) -> np.ndarray:
     P2 = np.hstack([R, t.reshape(3, 1)])
     X = cv2.triangulatePoints(P1, P2, n1.T.astype(float), n2.T.astype(float))
     return (X[:3] / np.where(np.abs(X[3]) < 1e-12, 1e-12, X[3])).T
-
-
-def _ray_cosines(R: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
-    """Cosines of the angles between the rays of correspondences (normalised) in camera 2's frame,
-    camera 1's turned by R: the parallax, for a point in front of both cameras."""
-    a, b = np.c_[n1, np.ones(len(n1))] @ R.T, np.c_[n2, np.ones(len(n2))]
-    return (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
 
 
 def _ray_angles_deg(X: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:
